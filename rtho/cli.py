@@ -1,0 +1,65 @@
+"""The `rtho` console script: one entry point for the lab, the server and the rig agent.
+
+Subcommands are loaded lazily: the science commands (`simulate`, `optimize`, `identify`,
+`records`) live in `rtho.commands`; `serve`, `db`, `token` and `demo` live in the server package
+and `agent` in the rig-agent package. This module is the only place in `rtho` that names those
+packages, and it imports them only when their command runs, so the science core itself never
+imports a web, database or HTTP library.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import click
+
+from rtho import __version__
+
+# name -> ("module:attribute", one-line help shown in `rtho --help`)
+LAZY_COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("server.demo:demo", "Run the seed's case-1 study end to end on this machine."),
+    "serve": ("server.cli:serve", "Run the RTHO server (REST API, dashboard, study engine)."),
+    "agent": ("rig_agent.cli:agent", "Run a rig agent that pulls tests and runs them on a rig."),
+    "db": ("server.cli:db", "Database maintenance (migrations)."),
+    "token": ("server.cli:token", "Create and list API tokens."),
+    "simulate": ("rtho.commands:simulate", "Run one design under one record and print JSON."),
+    "optimize": ("rtho.commands:optimize", "Run a whole study in-process (OPT-SIM)."),
+    "identify": ("rtho.commands:identify", "Identify a rig's plant from a white-noise test."),
+    "records": ("rtho.commands:records", "List the ground-motion records in the catalog."),
+}
+
+
+class LazyGroup(click.Group):
+    """A click group whose subcommands are imported on first use (click's documented recipe)."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(LAZY_COMMANDS)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in LAZY_COMMANDS:
+            return None
+        module_name, attr = LAZY_COMMANDS[cmd_name][0].split(":")
+        command = getattr(importlib.import_module(module_name), attr)
+        if not isinstance(command, click.Command):
+            raise click.ClickException(f"{module_name}:{attr} is not a click command")
+        return command
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = [(name, LAZY_COMMANDS[name][1]) for name in self.list_commands(ctx)]
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="rtho")
+def main() -> None:
+    """RTHO: real-time hybrid optimization of structures.
+
+    An optimizer proposes designs; each design is judged by a real-time hybrid simulation test
+    per earthquake record, run by rig agents against hardware or a simulated plant. Start with
+    `rtho demo`, or `rtho optimize --case two-story` for a purely numerical study.
+    """
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,312 @@
+"""The science subcommands of `rtho`: simulate, optimize, identify and records.
+
+They run entirely in-process (no server): `simulate` runs one design under one record,
+`optimize` runs a whole study (OPT-SIM when the mode is numerical), `identify` fits a rig's plant
+model from a band-limited white-noise test, `records` lists the shipped ground motions.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+from pydantic import ValidationError
+
+from rtho.spec import CASES, StudySpec, load_spec
+
+
+def _parse_sets(case: str, pairs: tuple[str, ...]) -> dict[str, float]:
+    """Parse `--set name=value` pairs into design-variable values, checking names and bounds."""
+    info = CASES[case]
+    params: dict[str, float] = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        name = name.strip()
+        if not sep:
+            raise click.BadParameter(f"expected name=value, got {pair!r}", param_hint="--set")
+        if name not in info.variables:
+            raise click.BadParameter(
+                f"unknown variable {name!r} for case {case}; it takes {sorted(info.variables)}",
+                param_hint="--set",
+            )
+        try:
+            value = float(text)
+        except ValueError:
+            raise click.BadParameter(f"{name}: {text!r} is not a number", param_hint="--set")
+        var = info.variables[name]
+        if not math.isfinite(value):
+            raise click.BadParameter(f"{name} must be finite", param_hint="--set")
+        if not var.lower <= value <= var.upper:
+            raise click.BadParameter(
+                f"{name}={value} is outside the case bounds [{var.lower}, {var.upper}] {var.unit}",
+                param_hint="--set",
+            )
+        params[name] = value
+    missing = sorted(set(info.variables) - set(params))
+    if missing:
+        raise click.BadParameter(f"missing values for {missing}", param_hint="--set")
+    return params
+
+
+def _load_record(record: str) -> Any:
+    from rtho.catalog import load_record
+    from rtho.ground_motions import RecordFormatError
+
+    try:
+        return load_record(record)
+    except RecordFormatError as exc:
+        raise click.BadParameter(str(exc), param_hint="--record") from exc
+    except (KeyError, FileNotFoundError) as exc:
+        raise click.BadParameter(
+            f"{record!r} is neither a catalog id (see `rtho records`) nor a readable file",
+            param_hint="--record",
+        ) from exc
+
+
+def _result_json(result: Any, request: dict[str, Any]) -> dict[str, Any]:
+    metrics = result.metrics or {}
+    out: dict[str, Any] = dict(request)
+    out.update(
+        status=result.status,
+        reason=result.reason,
+        peak_abs_acc=metrics.get("peak_abs_acc"),
+        peak_drift=metrics.get("peak_drift"),
+        per_floor=metrics.get("peak_abs_acc_per_dof"),
+        per_floor_disp=metrics.get("peak_disp_per_dof"),
+        units={"peak_abs_acc": "m/s^2", "peak_drift": "m", "per_floor": "m/s^2"},
+    )
+    if request["mode"] != "numerical":
+        out["tracking"] = result.tracking
+        out["timing"] = result.timing
+        out["safety_events"] = result.safety_events
+        out["gate"] = result.gate
+    return out
+
+
+def _export(channels: Any, path: Path) -> None:
+    if path.suffix.lower() == ".csv":
+        path.write_text(channels.to_csv())
+    elif path.suffix.lower() == ".npz":
+        path.write_bytes(channels.to_npz_bytes())
+    else:
+        raise click.BadParameter("export file must end in .csv or .npz", param_hint="--export")
+
+
+@click.command()
+@click.option("--case", type=click.Choice(sorted(CASES)), required=True,
+              help="two-story (seed case 1, shake table) or five-story-mr (seed case 2, MR damper).")
+@click.option("--record", required=True,
+              help="Catalog id (see `rtho records`, e.g. LA02-standin) or an AT2 / two-column file.")
+@click.option("--scale", type=float, default=1.0, show_default=True,
+              help="Amplitude scale applied to the record (0.1 = 10 %).")
+@click.option("--set", "sets", multiple=True, metavar="NAME=VALUE",
+              help="Design variable, e.g. --set cb=61.4 (N·s/m) or --set eta=0.272 --set omega_f=4.23.")
+@click.option("--mode", type=click.Choice(["numerical", "rths"]), default="numerical",
+              show_default=True, help="numerical model or a simulated RTHS test on a simulated rig.")
+@click.option("--rate", "rate_hz", type=click.IntRange(256, 4096), default=1024, show_default=True,
+              help="Loop rate, Hz.")
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True,
+              help="Seed for sensor noise and plant perturbation.")
+@click.option("--compensation/--no-compensation", default=True, show_default=True,
+              help="Model-based actuator/table compensation (RTHS only).")
+@click.option("--paced/--unpaced", default=False, show_default=True,
+              help="Run against the wall clock (as on hardware) or as fast as possible.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@click.option("--export", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write every channel (incl. the processed ground acceleration) to .csv or .npz.")
+def simulate(case: str, record: str, scale: float, sets: tuple[str, ...], mode: str, rate_hz: int,
+             seed: int, compensation: bool, paced: bool, as_json: bool, export: Path | None) -> None:
+    """Run one design under one ground-motion record and report its peak responses.
+
+    Prints peak absolute acceleration (m/s²), peak isolation drift (m) and per-floor peaks; in
+    RTHS mode also the tracking criteria (J1 delay in ms, J2/J3 in %) and loop timing.
+    """
+    from rtho.rths.loop import TestRequest, run_test
+
+    if not (math.isfinite(scale) and scale > 0):
+        raise click.BadParameter("scale must be a finite number > 0", param_hint="--scale")
+    params = _parse_sets(case, sets)
+    gm = _load_record(record)
+    request = TestRequest(case=case, mode=mode, params=params, record=gm, scale=scale,
+                          rate_hz=rate_hz, seed=seed, paced=paced,
+                          options={"compensation": compensation})
+    result = run_test(request)
+    summary = _result_json(result, {"case": case, "mode": mode, "params": params,
+                                    "record": record, "scale": scale, "rate_hz": rate_hz,
+                                    "seed": seed})
+    if export is not None:
+        _export(result.channels, export)
+        summary["export"] = str(export)
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+    else:
+        click.echo(f"{case} {mode} {params} under {record} x{scale}: {result.status}")
+        click.echo(f"  peak absolute acceleration {summary['peak_abs_acc']:.4f} m/s^2")
+        click.echo(f"  peak isolation drift       {summary['peak_drift'] * 100:.3f} cm")
+        if mode != "numerical" and result.tracking:
+            click.echo(f"  tracking: {json.dumps(result.tracking)}")
+    if result.status != "completed":
+        sys.exit(2)
+
+
+def _spec_from_options(spec_path: Path | None, case: str | None, records: tuple[str, ...],
+                       optimizer: str | None, seed: int | None, mode: str | None,
+                       settings: tuple[str, ...]) -> StudySpec:
+    data: dict[str, Any] = {}
+    if spec_path is not None:
+        try:
+            base = load_spec(spec_path)
+        except ValidationError as exc:
+            raise click.ClickException(f"{spec_path}: invalid study spec:\n{exc}") from exc
+        data = base.model_dump()
+    elif case is None:
+        raise click.UsageError("give --spec FILE or --case")
+    if case is not None:
+        data["case"] = case
+        data.setdefault("name", f"{case} OPT-SIM")
+    if records:
+        refs = []
+        for item in records:
+            rid, _, scale = item.partition("@")
+            refs.append({"id": rid, "scale": float(scale) if scale else CASES[data["case"]].default_scale})
+        data["records"] = refs
+    opt = dict(data.get("optimizer") or {})
+    if optimizer is not None:
+        opt["name"] = optimizer
+        opt["settings"] = {}
+    if seed is not None:
+        opt["seed"] = seed
+    for pair in settings:
+        key, sep, text = pair.partition("=")
+        if not sep:
+            raise click.BadParameter(f"expected key=value, got {pair!r}", param_hint="--setting")
+        opt.setdefault("settings", {})[key.strip()] = json.loads(text) if text else None
+    data["optimizer"] = opt
+    if mode is not None:
+        data["mode"] = mode
+    if mode == "numerical" or data.get("mode") == "numerical":
+        data.pop("hardware", None)
+    try:
+        return StudySpec.model_validate(data)
+    except ValidationError as exc:
+        raise click.ClickException(f"invalid study:\n{exc}") from exc
+
+
+@click.command()
+@click.option("--spec", "spec_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Study spec file (YAML or JSON); other options override it.")
+@click.option("--case", type=click.Choice(sorted(CASES)), help="Case, when no spec file is given.")
+@click.option("--record", "records", multiple=True, metavar="ID[@SCALE]",
+              help="Record and scale, repeatable, e.g. --record LA02-standin@0.1.")
+@click.option("--optimizer", type=click.Choice(["pso", "spso2011", "grid", "bo", "cmaes"]),
+              help="Optimizer (default: the spec's, else PSO with the seed's settings).")
+@click.option("--setting", "settings", multiple=True, metavar="KEY=JSON",
+              help="Optimizer setting, e.g. --setting swarm_size=5 --setting max_iterations=50.")
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), help="Optimizer and test seed.")
+@click.option("--mode", type=click.Choice(["numerical", "rths"]),
+              help="numerical (OPT-SIM) or simulated RTHS (RTHO on a simulated rig).")
+@click.option("--json", "as_json", is_flag=True, help="Print the final result as JSON.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the full result (history, optimizer state) as JSON.")
+def optimize(spec_path: Path | None, case: str | None, records: tuple[str, ...],
+             optimizer: str | None, settings: tuple[str, ...], seed: int | None, mode: str | None,
+             as_json: bool, out: Path | None) -> None:
+    """Run a whole study in this process and print the optimum.
+
+    With --mode numerical this is the seed's OPT-SIM: every candidate is scored by the numerical
+    model. With --mode rths every test runs on a simulated RTHS rig through the real-time loop.
+    """
+    from rtho.campaign import run_campaign
+    from rtho.catalog import load_record
+    from rtho.rths.loop import TestRequest, run_test
+
+    spec = _spec_from_options(spec_path, case, records, optimizer, seed, mode, settings)
+    cache: dict[str, Any] = {}
+
+    def evaluate(task: Any) -> dict[str, Any]:
+        if task.record_id not in cache:
+            cache[task.record_id] = load_record(task.record_id)
+        req = TestRequest(case=spec.case, mode="numerical" if spec.mode == "numerical" else "rths",
+                          params=task.params, record=cache[task.record_id], scale=task.scale,
+                          rate_hz=spec.rate_hz, seed=task.seed,
+                          options=spec.options.model_dump())
+        result = run_test(req)
+        metrics = dict(result.metrics or {})
+        if result.status != "completed":
+            metrics.setdefault("peak_abs_acc", float("nan"))
+            metrics.setdefault("peak_drift", float("nan"))
+        return metrics
+
+    started = time.perf_counter()
+
+    def on_generation(generation: int, best: Any, n_tests: int) -> None:
+        if not as_json and best is not None:
+            click.echo(f"generation {generation:3d}  tests {n_tests:5d}  best {best.params} "
+                       f"-> {best.objective:.4f} m/s^2{'' if best.feasible else ' (infeasible)'}")
+
+    result = run_campaign(spec, evaluate, on_generation=on_generation)
+    best = result.best
+    summary = {
+        "study": spec.name, "case": spec.case, "mode": spec.mode,
+        "optimizer": spec.optimizer.name, "seed": spec.optimizer.seed,
+        "records": [r.model_dump() for r in spec.records or []],
+        "best_params": best.params if best else None,
+        "best_peak_abs_acc": best.objective if best else None,
+        "feasible": best.feasible if best else None,
+        "n_tests": result.n_tests, "n_generations": result.n_generations,
+        "stop_reason": result.stop_reason, "wall_s": round(time.perf_counter() - started, 3),
+    }
+    if out is not None:
+        full = dict(summary, history=result.history, optimizer_state=result.optimizer_state)
+        out.write_text(json.dumps(full, indent=2))
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+    else:
+        click.echo(f"optimum: {summary['best_params']} -> {summary['best_peak_abs_acc']:.4f} m/s^2 "
+                   f"after {result.n_tests} tests ({result.stop_reason})")
+
+
+@click.command()
+@click.option("--rig", "rig_kind", type=click.Choice(["sim-shake-table", "sim-actuator-mr"]),
+              required=True, help="Rig to identify (simulated rigs; hardware via the agent).")
+@click.option("--duration", type=click.FloatRange(5.0, 600.0), default=60.0, show_default=True,
+              help="White-noise test length, s.")
+@click.option("--rate", "rate_hz", type=click.IntRange(256, 4096), default=1024, show_default=True,
+              help="Loop rate, Hz.")
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the identification (model + fit quality) as JSON.")
+def identify(rig_kind: str, duration: float, rate_hz: int, seed: int, out: Path | None) -> None:
+    """Identify a rig's command-to-displacement model from a band-limited white-noise test.
+
+    The fitted transfer function and its fit quality are printed (and written with --out); the
+    feedforward compensator of every later test is built from this identification.
+    """
+    from rtho.rths.identification import identify as run_identification
+    from rtho.rths.rigs import make_rig
+
+    rig = make_rig(rig_kind)
+    ident = run_identification(rig, rate_hz=rate_hz, duration_s=duration, seed=seed)
+    text = json.dumps(ident, indent=2)
+    if out is not None:
+        out.write_text(text)
+    click.echo(text)
+
+
+@click.command()
+@click.option("--json", "as_json", is_flag=True, help="Print as JSON.")
+def records(as_json: bool) -> None:
+    """List the ground-motion records shipped with RTHO (catalog ids for --record)."""
+    from rtho.catalog import catalog_entries
+
+    entries = catalog_entries()
+    if as_json:
+        click.echo(json.dumps(entries, indent=2))
+        return
+    for e in entries:
+        click.echo(f"{e['id']:<14} {e.get('name', '')[:60]:<60} {e.get('description', '')[:60]}")

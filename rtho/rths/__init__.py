@@ -1,0 +1,1 @@
+"""Real-time hybrid simulation core: rigs, simulated plants, compensation, stability, the loop."""

@@ -1,0 +1,231 @@
+"""The study spec: one validated description of a study, used by `rtho optimize` and the server.
+
+A spec names the case, the design variables and their bounds, the ground-motion records and
+scales, the objective, the drift constraint, the optimizer and its settings, and how tests are
+evaluated (numerical model, simulated RTHS or hardware). Bad input fails with a pydantic
+ValidationError whose `loc` names the field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+
+CaseId = Literal["two-story", "five-story-mr"]
+Mode = Literal["numerical", "rths", "hardware"]
+OptimizerName = Literal["pso", "spso2011", "grid", "bo", "cmaes"]
+
+
+@dataclass(frozen=True)
+class VariableInfo:
+    """A design variable of a case: its default bounds and unit."""
+
+    lower: float
+    upper: float
+    unit: str
+    description: str
+
+
+@dataclass(frozen=True)
+class CaseInfo:
+    """What a case offers: its design variables, drift limit and default record."""
+
+    title: str
+    variables: dict[str, VariableInfo]
+    drift_limit_m: float
+    default_record: str
+    default_scale: float
+
+
+CASES: dict[str, CaseInfo] = {
+    "two-story": CaseInfo(
+        title="Seed case 1: two-story specimen on a shake table, numerical base isolation",
+        variables={
+            # Seed study: c_b in [4.55, 201.73] N·s/m gives 2 % .. 100 % first-mode damping.
+            "cb": VariableInfo(4.55, 201.73, "N·s/m", "isolation viscous damping c_b"),
+        },
+        drift_limit_m=0.02,  # seed study: base drift < 2 cm (model scale)
+        default_record="LA02-standin",
+        default_scale=0.1,  # seed study: small-table records scaled to 10 %
+    ),
+    "five-story-mr": CaseInfo(
+        title="Seed case 2: five-story isolated building, 200-kN MR damper in the isolation",
+        variables={
+            # Bounds are ours (the seed leaves them open); they bracket the seed's optimum
+            # eta = 0.272, omega_f = 4.2327 rad/s with room on both sides.
+            "eta": VariableInfo(0.02, 1.0, "-", "RILD loss factor"),
+            "omega_f": VariableInfo(0.5, 15.0, "rad/s", "RILD all-pass corner frequency"),
+        },
+        drift_limit_m=0.10,  # seed study: isolation drift < 10 cm
+        default_record="LA02-standin",
+        default_scale=0.2,  # seed study: LA02 at 20 %
+    ),
+}
+
+
+class DesignVariable(BaseModel):
+    """One design variable with its search bounds (SI units of the case)."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    lower: float
+    upper: float
+
+    @field_validator("lower", "upper")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError("must be a finite number")
+        return value
+
+    @model_validator(mode="after")
+    def _ordered(self) -> DesignVariable:
+        if not self.lower < self.upper:
+            raise ValueError(f"lower bound {self.lower} must be below upper bound {self.upper}")
+        return self
+
+
+class RecordRef(BaseModel):
+    """A ground-motion record (catalog id, uploaded record id or file path) and its scale."""
+
+    model_config = ConfigDict(extra="forbid")
+    id: str = Field(min_length=1, max_length=500)
+    scale: float = 1.0
+
+    @field_validator("scale")
+    @classmethod
+    def _scale(cls, value: float) -> float:
+        if not math.isfinite(value) or value <= 0.0:
+            raise ValueError("scale must be a finite number > 0")
+        if value > 100.0:
+            raise ValueError("scale must be <= 100")
+        return value
+
+    @field_validator("id")
+    @classmethod
+    def _known(cls, value: str, info: ValidationInfo) -> str:
+        from rtho.catalog import catalog_ids
+
+        context = info.context or {}
+        known = set(catalog_ids()) | set(context.get("record_ids", ()))
+        if value in known:
+            return value
+        if context.get("allow_files", True) and Path(value).is_file():
+            return value
+        raise ValueError(f"unknown record {value!r}: not in the catalog, uploads or files")
+
+
+class DriftConstraint(BaseModel):
+    """Peak isolation drift limit, m."""
+
+    model_config = ConfigDict(extra="forbid")
+    limit_m: float = Field(gt=0.0, le=1.0)
+
+
+class OptimizerSpec(BaseModel):
+    """Which optimizer, its seed and its settings (validated by the optimizer itself)."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: OptimizerName = "pso"
+    seed: int = Field(default=0, ge=0, le=2**32 - 1)
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _settings(self) -> OptimizerSpec:
+        from rtho.optimizers import validate_settings
+
+        self.settings = validate_settings(self.name, self.settings)
+        return self
+
+
+class RTHSOptions(BaseModel):
+    """How a simulated or hardware RTHS test is run."""
+
+    model_config = ConfigDict(extra="forbid")
+    compensation: bool = True
+    sensor_noise: bool = True
+    perturb_plant: bool = False
+    paced: bool = False
+
+
+class StudySpec(BaseModel):
+    """A whole study: what to optimize, under which records, with which optimizer and rig."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=200)
+    case: CaseId
+    variables: list[DesignVariable] | None = None
+    records: list[RecordRef] | None = None
+    objective: Literal["peak_abs_acc"] = "peak_abs_acc"
+    constraint: DriftConstraint | None = None
+    optimizer: OptimizerSpec = Field(default_factory=OptimizerSpec)
+    mode: Mode = "numerical"
+    rate_hz: int = Field(default=1024, ge=256, le=4096)
+    options: RTHSOptions = Field(default_factory=RTHSOptions)
+    max_tests: int | None = Field(default=None, ge=1, le=1_000_000)
+
+    @model_validator(mode="after")
+    def _defaults_and_names(self) -> StudySpec:
+        info = CASES[self.case]
+        if self.variables is None:
+            self.variables = [
+                DesignVariable(name=n, lower=v.lower, upper=v.upper)
+                for n, v in info.variables.items()
+            ]
+        names = [v.name for v in self.variables]
+        if sorted(names) != sorted(info.variables):
+            raise ValueError(
+                f"variables: case {self.case!r} takes exactly {sorted(info.variables)}, got {names}"
+            )
+        if self.records is None:
+            self.records = [RecordRef(id=info.default_record, scale=info.default_scale)]
+        if not self.records:
+            raise ValueError("records: at least one record is needed")
+        if self.constraint is None:
+            self.constraint = DriftConstraint(limit_m=info.drift_limit_m)
+        return self
+
+    @property
+    def bounds(self) -> dict[str, tuple[float, float]]:
+        """Design-variable bounds by name."""
+        assert self.variables is not None
+        return {v.name: (v.lower, v.upper) for v in self.variables}
+
+    @property
+    def rig_kind(self) -> str:
+        """Rig kind that the tests of this study need."""
+        return required_rig_kind(self.case, self.mode)
+
+
+def required_rig_kind(case: str, mode: str) -> str:
+    """Map (case, mode) to the rig kind whose agents may run the tests."""
+    if mode == "numerical":
+        return "numerical"
+    table = {
+        ("two-story", "rths"): "sim-shake-table",
+        ("five-story-mr", "rths"): "sim-actuator-mr",
+        ("two-story", "hardware"): "shake-table",
+        ("five-story-mr", "hardware"): "actuator-mr",
+    }
+    return table[(case, mode)]
+
+
+def per_test_seed(study_seed: int, generation: int, candidate_index: int, record_index: int) -> int:
+    """Reproducible per-test seed (noise, plant perturbation), whichever agent runs the test."""
+    seq = np.random.SeedSequence([study_seed, generation, candidate_index, record_index])
+    return int(seq.generate_state(1, dtype=np.uint32)[0])
+
+
+def load_spec(path: str | Path, context: dict[str, Any] | None = None) -> StudySpec:
+    """Read a study spec from a YAML or JSON file and validate it."""
+    text = Path(path).read_text()
+    data = yaml.safe_load(text)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a study spec must be a mapping (YAML or JSON object)")
+    return StudySpec.model_validate(data, context=context)

@@ -1,0 +1,313 @@
+"""Ground-motion records: PEER AT2 and two-column parsers, resampling, scaling and filters.
+
+Records are held unscaled in m/s² (`GroundMotion.acc`). `process(gm, scale, rate_hz)` turns one
+into the excitation of a test: resample to the loop rate, scale, then the seed's 2-pole
+Butterworth high-pass at 0.25 Hz.
+
+Choices of ours (the seed does not say):
+- Resampling uses `scipy.signal.resample_poly` (polyphase FIR with a Kaiser-window anti-aliasing
+  filter) whenever rate_hz·dt is a ratio of small integers (true for every PEER step, e.g.
+  0.01 s → 1024 Hz is 256/25): a record is band-limited data, and this interpolates it without the
+  imaging of linear interpolation or the periodicity assumption of FFT resampling. Other ratios
+  fall back to a cubic spline.
+- The high-pass runs causally (`sosfilt`, a true 2-pole filter as the seed names it). Its phase
+  lead only affects content near and below 0.25 Hz, under the 0.40 Hz and 0.85 Hz isolated modes.
+  Processing is offline, so `zero_phase=True` is offered too (forward-backward, magnitude squared).
+- The 20-Hz low-pass of measured accelerations (post-processing) is zero-phase (`sosfiltfilt`),
+  so peaks are not shifted; its magnitude is the square of the 2-pole response (-6 dB at 20 Hz).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import scipy.signal
+from scipy.integrate import cumulative_trapezoid
+from scipy.interpolate import CubicSpline
+
+G = 9.80665  # standard gravity, m/s² (CGPM 1901), the unit of PEER AT2 values
+
+HIGHPASS_FC_HZ = 0.25  # seed study: 2-pole Butterworth high-pass at 0.25 Hz
+HIGHPASS_ORDER = 2  # seed study
+LOWPASS_FC_HZ = 20.0  # seed study: measured accelerations low-passed at 20 Hz
+LOWPASS_ORDER = 2  # our choice (the seed gives no order for the low-pass)
+
+
+class RecordFormatError(ValueError):
+    """A ground-motion file that cannot be read; the message names the line."""
+
+
+@dataclass
+class GroundMotion:
+    """An equally spaced ground-acceleration record, unscaled, in m/s²."""
+
+    name: str
+    dt: float
+    acc: np.ndarray
+    source: str = ""
+    description: str = ""
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def npts(self) -> int:
+        """Number of samples."""
+        return len(self.acc)
+
+    @property
+    def duration(self) -> float:
+        """(npts - 1) · dt, s."""
+        return (self.npts - 1) * self.dt
+
+    @property
+    def pga(self) -> float:
+        """Peak ground acceleration, m/s²."""
+        return float(np.max(np.abs(self.acc))) if self.npts else 0.0
+
+    @property
+    def t(self) -> np.ndarray:
+        """Sample times, s."""
+        return np.arange(self.npts) * self.dt
+
+
+def _read_text(path_or_text: str | Path) -> tuple[str, str, str]:
+    """(text, name, source) from a path or from the text itself."""
+    if isinstance(path_or_text, Path):
+        p = path_or_text
+        return p.read_text(errors="replace"), p.stem, str(p)
+    s = str(path_or_text)
+    if "\n" not in s and len(s) < 4096:
+        p = Path(s)
+        if p.is_file():
+            return p.read_text(errors="replace"), p.stem, str(p)
+        raise RecordFormatError(f"{s}: no such file (and not record text)")
+    return s, "record", "text"
+
+
+_NPTS_DT_KEYED = re.compile(
+    r"NPTS\s*[=:]?\s*(\d+)\s*[,;]?\s*DT\s*[=:]?\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[EeDd][-+]?\d+)?)",
+    re.IGNORECASE,
+)
+_NPTS_DT_OLD = re.compile(
+    r"^\s*(\d+)\s*[,\s]\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[EeDd][-+]?\d+)?)\s+NPTS\s*,?\s*DT",
+    re.IGNORECASE,
+)
+
+
+def _parse_npts_dt(line: str, lineno: int) -> tuple[int, float]:
+    m = _NPTS_DT_KEYED.search(line) or _NPTS_DT_OLD.search(line)
+    if not m:
+        raise RecordFormatError(
+            f"line {lineno}: expected NPTS and DT (e.g. 'NPTS=  5372, DT= .0100 SEC'), "
+            f"got {line.strip()!r}"
+        )
+    npts = int(m.group(1))
+    dt = float(m.group(2).replace("D", "E").replace("d", "e"))
+    if npts < 1:
+        raise RecordFormatError(f"line {lineno}: NPTS must be >= 1, got {npts}")
+    if not (np.isfinite(dt) and dt > 0.0):
+        raise RecordFormatError(f"line {lineno}: DT must be > 0, got {dt}")
+    return npts, dt
+
+
+def _float(token: str) -> float:
+    return float(token.replace("D", "E").replace("d", "e"))
+
+
+def read_at2(path_or_text: str | Path) -> GroundMotion:
+    """Read a PEER AT2 file (4 header lines, values in g) into m/s²."""
+    text, name, source = _read_text(path_or_text)
+    lines = text.splitlines()
+    if len(lines) < 4:
+        raise RecordFormatError(
+            f"line {len(lines) + 1}: AT2 needs 4 header lines, the file has {len(lines)} lines"
+        )
+    npts, dt = _parse_npts_dt(lines[3], 4)
+    values: list[float] = []
+    per_line: int | None = None
+    last_line = 4
+    for lineno, line in enumerate(lines[4:], start=5):
+        tokens = line.replace(",", " ").split()
+        if not tokens:
+            continue
+        if per_line is None:
+            per_line = len(tokens)
+        expected = min(per_line, max(npts - len(values), 1))
+        for tok in tokens:
+            try:
+                v = _float(tok)
+            except ValueError:
+                raise RecordFormatError(
+                    f"line {lineno}: expected {expected} numbers, got {tok!r} in {line.strip()!r}"
+                ) from None
+            if not np.isfinite(v):
+                raise RecordFormatError(f"line {lineno}: value {tok!r} is not finite")
+            values.append(v)
+        last_line = lineno
+    if len(values) != npts:
+        raise RecordFormatError(
+            f"line 4: NPTS = {npts} but {len(values)} values were found (last data line "
+            f"{last_line})"
+        )
+    header = [ln.strip() for ln in lines[:3]]
+    return GroundMotion(
+        name=name,
+        dt=dt,
+        acc=np.asarray(values) * G,
+        source=source,
+        description=" / ".join(h for h in header[1:2] if h) or header[0],
+        meta={"header": header, "format": "at2"},
+    )
+
+
+_SPLIT = re.compile(r"[,;\s]+")
+
+
+def read_two_column(path_or_text: str | Path) -> GroundMotion:
+    """Read `time [s], acceleration [m/s²]` rows (comma or whitespace), optional header line.
+
+    Blank lines and lines starting with '#' are skipped; the times must be equally spaced within
+    1e-6 relative.
+    """
+    text, name, source = _read_text(path_or_text)
+    times: list[float] = []
+    accs: list[float] = []
+    rows: list[int] = []
+    header: str | None = None
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        tokens = [t for t in _SPLIT.split(s) if t]
+        try:
+            nums = [_float(t) for t in tokens]
+        except ValueError:
+            if not times and header is None:
+                header = s
+                continue
+            raise RecordFormatError(
+                f"line {lineno}: expected 2 numbers (time, acceleration), got {s!r}"
+            ) from None
+        if len(nums) != 2:
+            raise RecordFormatError(
+                f"line {lineno}: expected 2 numbers (time, acceleration), got {len(nums)}: {s!r}"
+            )
+        if not all(np.isfinite(nums)):
+            raise RecordFormatError(f"line {lineno}: values must be finite, got {s!r}")
+        times.append(nums[0])
+        accs.append(nums[1])
+        rows.append(lineno)
+    if len(times) < 2:
+        raise RecordFormatError(f"line {len(text.splitlines())}: need at least 2 data rows")
+    t = np.asarray(times)
+    steps = np.diff(t)
+    dt = (t[-1] - t[0]) / (len(t) - 1)
+    if not dt > 0.0:
+        raise RecordFormatError(f"line {rows[1]}: times must increase")
+    bad = np.nonzero(np.abs(steps - dt) > 1e-6 * dt)[0]
+    if bad.size:
+        i = int(bad[0])
+        raise RecordFormatError(
+            f"line {rows[i + 1]}: time step {steps[i]:.9g} s differs from the mean step "
+            f"{dt:.9g} s (times must be equally spaced)"
+        )
+    return GroundMotion(
+        name=name,
+        dt=float(dt),
+        acc=np.asarray(accs),
+        source=source,
+        description=header or "",
+        meta={"format": "two-column", "t0": float(t[0])},
+    )
+
+
+def looks_like_at2(text: str) -> bool:
+    """Does the text have an AT2 header (NPTS and DT on its 4th line)?"""
+    lines = text.splitlines()
+    if len(lines) < 4:
+        return False
+    return bool(_NPTS_DT_KEYED.search(lines[3]) or _NPTS_DT_OLD.search(lines[3]))
+
+
+def read_record(path: str | Path) -> GroundMotion:
+    """Read a record file, AT2 or two-column, chosen from its content."""
+    text, name, source = _read_text(Path(path))
+    gm = read_at2(text) if looks_like_at2(text) else read_two_column(text)
+    gm.name, gm.source = name, source
+    return gm
+
+
+def resample(acc: np.ndarray, dt: float, rate_hz: float) -> np.ndarray:
+    """Resample a band-limited record from step dt to rate_hz; samples at k / rate_hz, k >= 0.
+
+    The output covers the record's duration: floor((npts - 1) · dt · rate_hz) + 1 samples.
+    """
+    acc = np.asarray(acc, dtype=np.float64)
+    if not (np.isfinite(dt) and dt > 0.0 and np.isfinite(rate_hz) and rate_hz > 0.0):
+        raise ValueError(f"dt and rate_hz must be > 0, got dt={dt}, rate_hz={rate_hz}")
+    if acc.size < 2:
+        return acc.copy()
+    n_out = int(np.floor((acc.size - 1) * dt * rate_hz + 1e-9)) + 1
+    ratio = Fraction(rate_hz * dt).limit_denominator(1000)
+    if abs(float(ratio) - rate_hz * dt) <= 1e-9 * rate_hz * dt:
+        if ratio == 1:
+            out = acc.copy()
+        else:
+            out = scipy.signal.resample_poly(acc, ratio.numerator, ratio.denominator)
+    else:
+        t_in = np.arange(acc.size) * dt
+        out = CubicSpline(t_in, acc)(np.arange(n_out) / rate_hz)
+    if out.size < n_out:
+        out = np.concatenate([out, np.zeros(n_out - out.size)])
+    return np.asarray(out[:n_out])
+
+
+def _check_filter(fc: float, rate_hz: float) -> None:
+    if not (np.isfinite(fc) and 0.0 < fc < 0.5 * rate_hz):
+        raise ValueError(f"cut-off {fc} Hz must lie in (0, {0.5 * rate_hz}) Hz for {rate_hz} Hz")
+
+
+def highpass(
+    acc: np.ndarray,
+    rate_hz: float,
+    fc: float = HIGHPASS_FC_HZ,
+    order: int = HIGHPASS_ORDER,
+    zero_phase: bool = False,
+) -> np.ndarray:
+    """Butterworth high-pass (seed: 2 poles at 0.25 Hz); causal unless zero_phase."""
+    _check_filter(fc, rate_hz)
+    sos = scipy.signal.butter(order, fc, btype="highpass", fs=rate_hz, output="sos")
+    x = np.asarray(acc, dtype=np.float64)
+    if zero_phase:
+        return scipy.signal.sosfiltfilt(sos, x, padlen=min(3 * (2 * len(sos) + 1), x.size - 1))
+    return scipy.signal.sosfilt(sos, x)
+
+
+def lowpass(
+    acc: np.ndarray, rate_hz: float, fc: float = LOWPASS_FC_HZ, order: int = LOWPASS_ORDER
+) -> np.ndarray:
+    """Zero-phase Butterworth low-pass (seed: measured accelerations at 20 Hz)."""
+    _check_filter(fc, rate_hz)
+    sos = scipy.signal.butter(order, fc, btype="lowpass", fs=rate_hz, output="sos")
+    x = np.asarray(acc, dtype=np.float64)
+    if x.size < 2:
+        return x.copy()
+    return scipy.signal.sosfiltfilt(sos, x, padlen=min(3 * (2 * len(sos) + 1), x.size - 1))
+
+
+def process(gm: GroundMotion, scale: float, rate_hz: float) -> np.ndarray:
+    """Test excitation at rate_hz, m/s²: resample → scale → causal 0.25-Hz 2-pole high-pass."""
+    if not (np.isfinite(scale) and scale > 0.0):
+        raise ValueError(f"scale must be a finite number > 0, got {scale}")
+    return highpass(resample(gm.acc, gm.dt, rate_hz) * float(scale), rate_hz)
+
+
+def integrate(acc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and displacement by the trapezoidal rule, both starting at zero."""
+    acc = np.asarray(acc, dtype=np.float64)
+    vel = cumulative_trapezoid(acc, dx=dt, initial=0.0)
+    disp = cumulative_trapezoid(vel, dx=dt, initial=0.0)
+    return vel, disp

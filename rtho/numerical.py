@@ -1,0 +1,47 @@
+"""Fully numerical linear response of a shear building to a ground acceleration (OPT-SIM, case 1).
+
+The building's state space (`ShearBuilding.state_space`) is discretised exactly for the loop step
+1 / rate_hz with a first-order (triangle) hold: the processed ground acceleration is a sampled,
+band-limited signal, and linear interpolation between its samples is the closer continuous
+reading of it (the same as scipy.signal.lsim's default). The extra base-force input is held at
+zero. Discretising is a small matrix exponential, negligible beside the
+simulation, so it is not cached.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtho.channels import Channels
+from rtho.lti import DiscreteSystem, discretize, simulate
+from rtho.objectives import channels_from_response
+from rtho.structures import ShearBuilding
+
+HOLD = "foh"  # our choice, see the module docstring
+
+
+def _discrete_for(building: ShearBuilding, rate_hz: int) -> DiscreteSystem:
+    A, B, C, D = building.state_space()
+    return discretize(A, B, C, D, 1.0 / rate_hz, hold=HOLD)
+
+
+def simulate_linear_case(building: ShearBuilding, ground_acc: np.ndarray, rate_hz: int) -> Channels:
+    """Channels t, ground_acc, acc_<dof> (absolute), disp_<dof>, vel_<dof> at rate_hz."""
+    if not (isinstance(rate_hz, int | np.integer) and rate_hz > 0):
+        raise ValueError(f"rate_hz must be a positive integer, got {rate_hz!r}")
+    ag = np.asarray(ground_acc, dtype=np.float64).ravel()
+    if not np.all(np.isfinite(ag)):
+        raise ValueError("ground_acc contains NaN or inf")
+    sys = _discrete_for(building, int(rate_hz))
+    u = np.zeros((ag.size, sys.n_inputs))
+    u[:, 0] = ag
+    y, _ = simulate(sys, u)
+    n = building.n
+    return channels_from_response(
+        1.0 / rate_hz,
+        ag,
+        building.dof_names,
+        disp=y[:, :n],
+        abs_acc=y[:, 2 * n : 3 * n],
+        vel=y[:, n : 2 * n],
+    )

@@ -60,8 +60,9 @@ class Channels:
         meta = {"dt": self.dt, "units": self.units, "order": self.names()}
         buf = io.BytesIO()
         arrays = {f"ch_{i}": v for i, v in enumerate(self.data.values())}
-        np.savez_compressed(buf, **{META_KEY: np.frombuffer(json.dumps(meta).encode(), np.uint8)},
-                            **arrays)
+        np.savez_compressed(
+            buf, **{META_KEY: np.frombuffer(json.dumps(meta).encode(), np.uint8)}, **arrays
+        )
         return buf.getvalue()
 
     @classmethod
@@ -101,5 +102,7 @@ class Channels:
         return {
             "dt": self.dt * step,
             "units": self.units,
-            "data": {n: np.asarray(v[::step], dtype=np.float64).tolist() for n, v in self.data.items()},
+            "data": {
+                n: np.asarray(v[::step], dtype=np.float64).tolist() for n, v in self.data.items()
+            },
         }

@@ -98,29 +98,84 @@ def _export(channels: Any, path: Path) -> None:
 
 
 @click.command()
-@click.option("--case", type=click.Choice(sorted(CASES)), required=True,
-              help="two-story (seed case 1, shake table) or five-story-mr (seed case 2, MR damper).")
-@click.option("--record", required=True,
-              help="Catalog id (see `rtho records`, e.g. LA02-standin) or an AT2 / two-column file.")
-@click.option("--scale", type=float, default=1.0, show_default=True,
-              help="Amplitude scale applied to the record (0.1 = 10 %).")
-@click.option("--set", "sets", multiple=True, metavar="NAME=VALUE",
-              help="Design variable, e.g. --set cb=61.4 (N·s/m) or --set eta=0.272 --set omega_f=4.23.")
-@click.option("--mode", type=click.Choice(["numerical", "rths"]), default="numerical",
-              show_default=True, help="numerical model or a simulated RTHS test on a simulated rig.")
-@click.option("--rate", "rate_hz", type=click.IntRange(256, 4096), default=1024, show_default=True,
-              help="Loop rate, Hz.")
-@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True,
-              help="Seed for sensor noise and plant perturbation.")
-@click.option("--compensation/--no-compensation", default=True, show_default=True,
-              help="Model-based actuator/table compensation (RTHS only).")
-@click.option("--paced/--unpaced", default=False, show_default=True,
-              help="Run against the wall clock (as on hardware) or as fast as possible.")
+@click.option(
+    "--case",
+    type=click.Choice(sorted(CASES)),
+    required=True,
+    help="two-story (seed case 1, shake table) or five-story-mr (seed case 2, MR damper).",
+)
+@click.option(
+    "--record",
+    required=True,
+    help="Catalog id (see `rtho records`, e.g. LA02-standin) or an AT2 / two-column file.",
+)
+@click.option(
+    "--scale",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Amplitude scale applied to the record (0.1 = 10 %).",
+)
+@click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="Design variable, e.g. --set cb=61.4 (N·s/m) or --set eta=0.272 --set omega_f=4.23.",
+)
+@click.option(
+    "--mode",
+    type=click.Choice(["numerical", "rths"]),
+    default="numerical",
+    show_default=True,
+    help="numerical model or a simulated RTHS test on a simulated rig.",
+)
+@click.option(
+    "--rate",
+    "rate_hz",
+    type=click.IntRange(256, 4096),
+    default=1024,
+    show_default=True,
+    help="Loop rate, Hz.",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(0, 2**32 - 1),
+    default=0,
+    show_default=True,
+    help="Seed for sensor noise and plant perturbation.",
+)
+@click.option(
+    "--compensation/--no-compensation",
+    default=True,
+    show_default=True,
+    help="Model-based actuator/table compensation (RTHS only).",
+)
+@click.option(
+    "--paced/--unpaced",
+    default=False,
+    show_default=True,
+    help="Run against the wall clock (as on hardware) or as fast as possible.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
-@click.option("--export", type=click.Path(dir_okay=False, path_type=Path),
-              help="Write every channel (incl. the processed ground acceleration) to .csv or .npz.")
-def simulate(case: str, record: str, scale: float, sets: tuple[str, ...], mode: str, rate_hz: int,
-             seed: int, compensation: bool, paced: bool, as_json: bool, export: Path | None) -> None:
+@click.option(
+    "--export",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Write every channel (incl. the processed ground acceleration) to .csv or .npz.",
+)
+def simulate(
+    case: str,
+    record: str,
+    scale: float,
+    sets: tuple[str, ...],
+    mode: str,
+    rate_hz: int,
+    seed: int,
+    compensation: bool,
+    paced: bool,
+    as_json: bool,
+    export: Path | None,
+) -> None:
     """Run one design under one ground-motion record and report its peak responses.
 
     Prints peak absolute acceleration (m/s²), peak isolation drift (m) and per-floor peaks; in
@@ -132,13 +187,30 @@ def simulate(case: str, record: str, scale: float, sets: tuple[str, ...], mode: 
         raise click.BadParameter("scale must be a finite number > 0", param_hint="--scale")
     params = _parse_sets(case, sets)
     gm = _load_record(record)
-    request = TestRequest(case=case, mode=mode, params=params, record=gm, scale=scale,
-                          rate_hz=rate_hz, seed=seed, paced=paced,
-                          options={"compensation": compensation})
+    request = TestRequest(
+        case=case,
+        mode=mode,
+        params=params,
+        record=gm,
+        scale=scale,
+        rate_hz=rate_hz,
+        seed=seed,
+        paced=paced,
+        options={"compensation": compensation},
+    )
     result = run_test(request)
-    summary = _result_json(result, {"case": case, "mode": mode, "params": params,
-                                    "record": record, "scale": scale, "rate_hz": rate_hz,
-                                    "seed": seed})
+    summary = _result_json(
+        result,
+        {
+            "case": case,
+            "mode": mode,
+            "params": params,
+            "record": record,
+            "scale": scale,
+            "rate_hz": rate_hz,
+            "seed": seed,
+        },
+    )
     if export is not None:
         _export(result.channels, export)
         summary["export"] = str(export)
@@ -154,9 +226,15 @@ def simulate(case: str, record: str, scale: float, sets: tuple[str, ...], mode: 
         sys.exit(2)
 
 
-def _spec_from_options(spec_path: Path | None, case: str | None, records: tuple[str, ...],
-                       optimizer: str | None, seed: int | None, mode: str | None,
-                       settings: tuple[str, ...]) -> StudySpec:
+def _spec_from_options(
+    spec_path: Path | None,
+    case: str | None,
+    records: tuple[str, ...],
+    optimizer: str | None,
+    seed: int | None,
+    mode: str | None,
+    settings: tuple[str, ...],
+) -> StudySpec:
     data: dict[str, Any] = {}
     if spec_path is not None:
         try:
@@ -173,7 +251,9 @@ def _spec_from_options(spec_path: Path | None, case: str | None, records: tuple[
         refs = []
         for item in records:
             rid, _, scale = item.partition("@")
-            refs.append({"id": rid, "scale": float(scale) if scale else CASES[data["case"]].default_scale})
+            refs.append(
+                {"id": rid, "scale": float(scale) if scale else CASES[data["case"]].default_scale}
+            )
         data["records"] = refs
     opt = dict(data.get("optimizer") or {})
     if optimizer is not None:
@@ -198,24 +278,55 @@ def _spec_from_options(spec_path: Path | None, case: str | None, records: tuple[
 
 
 @click.command()
-@click.option("--spec", "spec_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="Study spec file (YAML or JSON); other options override it.")
+@click.option(
+    "--spec",
+    "spec_path",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Study spec file (YAML or JSON); other options override it.",
+)
 @click.option("--case", type=click.Choice(sorted(CASES)), help="Case, when no spec file is given.")
-@click.option("--record", "records", multiple=True, metavar="ID[@SCALE]",
-              help="Record and scale, repeatable, e.g. --record LA02-standin@0.1.")
-@click.option("--optimizer", type=click.Choice(["pso", "spso2011", "grid", "bo", "cmaes"]),
-              help="Optimizer (default: the spec's, else PSO with the seed's settings).")
-@click.option("--setting", "settings", multiple=True, metavar="KEY=JSON",
-              help="Optimizer setting, e.g. --setting swarm_size=5 --setting max_iterations=50.")
+@click.option(
+    "--record",
+    "records",
+    multiple=True,
+    metavar="ID[@SCALE]",
+    help="Record and scale, repeatable, e.g. --record LA02-standin@0.1.",
+)
+@click.option(
+    "--optimizer",
+    type=click.Choice(["pso", "spso2011", "grid", "bo", "cmaes"]),
+    help="Optimizer (default: the spec's, else PSO with the seed's settings).",
+)
+@click.option(
+    "--setting",
+    "settings",
+    multiple=True,
+    metavar="KEY=JSON",
+    help="Optimizer setting, e.g. --setting swarm_size=5 --setting max_iterations=50.",
+)
 @click.option("--seed", type=click.IntRange(0, 2**32 - 1), help="Optimizer and test seed.")
-@click.option("--mode", type=click.Choice(["numerical", "rths"]),
-              help="numerical (OPT-SIM) or simulated RTHS (RTHO on a simulated rig).")
+@click.option(
+    "--mode",
+    type=click.Choice(["numerical", "rths"]),
+    help="numerical (OPT-SIM) or simulated RTHS (RTHO on a simulated rig).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the final result as JSON.")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
-              help="Write the full result (history, optimizer state) as JSON.")
-def optimize(spec_path: Path | None, case: str | None, records: tuple[str, ...],
-             optimizer: str | None, settings: tuple[str, ...], seed: int | None, mode: str | None,
-             as_json: bool, out: Path | None) -> None:
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Write the full result (history, optimizer state) as JSON.",
+)
+def optimize(
+    spec_path: Path | None,
+    case: str | None,
+    records: tuple[str, ...],
+    optimizer: str | None,
+    settings: tuple[str, ...],
+    seed: int | None,
+    mode: str | None,
+    as_json: bool,
+    out: Path | None,
+) -> None:
     """Run a whole study in this process and print the optimum.
 
     With --mode numerical this is the seed's OPT-SIM: every candidate is scored by the numerical
@@ -231,10 +342,16 @@ def optimize(spec_path: Path | None, case: str | None, records: tuple[str, ...],
     def evaluate(task: Any) -> dict[str, Any]:
         if task.record_id not in cache:
             cache[task.record_id] = load_record(task.record_id)
-        req = TestRequest(case=spec.case, mode="numerical" if spec.mode == "numerical" else "rths",
-                          params=task.params, record=cache[task.record_id], scale=task.scale,
-                          rate_hz=spec.rate_hz, seed=task.seed,
-                          options=spec.options.model_dump())
+        req = TestRequest(
+            case=spec.case,
+            mode="numerical" if spec.mode == "numerical" else "rths",
+            params=task.params,
+            record=cache[task.record_id],
+            scale=task.scale,
+            rate_hz=spec.rate_hz,
+            seed=task.seed,
+            options=spec.options.model_dump(),
+        )
         result = run_test(req)
         metrics = dict(result.metrics or {})
         if result.status != "completed":
@@ -246,20 +363,27 @@ def optimize(spec_path: Path | None, case: str | None, records: tuple[str, ...],
 
     def on_generation(generation: int, best: Any, n_tests: int) -> None:
         if not as_json and best is not None:
-            click.echo(f"generation {generation:3d}  tests {n_tests:5d}  best {best.params} "
-                       f"-> {best.objective:.4f} m/s^2{'' if best.feasible else ' (infeasible)'}")
+            click.echo(
+                f"generation {generation:3d}  tests {n_tests:5d}  best {best.params} "
+                f"-> {best.objective:.4f} m/s^2{'' if best.feasible else ' (infeasible)'}"
+            )
 
     result = run_campaign(spec, evaluate, on_generation=on_generation)
     best = result.best
     summary = {
-        "study": spec.name, "case": spec.case, "mode": spec.mode,
-        "optimizer": spec.optimizer.name, "seed": spec.optimizer.seed,
+        "study": spec.name,
+        "case": spec.case,
+        "mode": spec.mode,
+        "optimizer": spec.optimizer.name,
+        "seed": spec.optimizer.seed,
         "records": [r.model_dump() for r in spec.records or []],
         "best_params": best.params if best else None,
         "best_peak_abs_acc": best.objective if best else None,
         "feasible": best.feasible if best else None,
-        "n_tests": result.n_tests, "n_generations": result.n_generations,
-        "stop_reason": result.stop_reason, "wall_s": round(time.perf_counter() - started, 3),
+        "n_tests": result.n_tests,
+        "n_generations": result.n_generations,
+        "stop_reason": result.stop_reason,
+        "wall_s": round(time.perf_counter() - started, 3),
     }
     if out is not None:
         full = dict(summary, history=result.history, optimizer_state=result.optimizer_state)
@@ -267,20 +391,41 @@ def optimize(spec_path: Path | None, case: str | None, records: tuple[str, ...],
     if as_json:
         click.echo(json.dumps(summary, indent=2))
     else:
-        click.echo(f"optimum: {summary['best_params']} -> {summary['best_peak_abs_acc']:.4f} m/s^2 "
-                   f"after {result.n_tests} tests ({result.stop_reason})")
+        click.echo(
+            f"optimum: {summary['best_params']} -> {summary['best_peak_abs_acc']:.4f} m/s^2 "
+            f"after {result.n_tests} tests ({result.stop_reason})"
+        )
 
 
 @click.command()
-@click.option("--rig", "rig_kind", type=click.Choice(["sim-shake-table", "sim-actuator-mr"]),
-              required=True, help="Rig to identify (simulated rigs; hardware via the agent).")
-@click.option("--duration", type=click.FloatRange(5.0, 600.0), default=60.0, show_default=True,
-              help="White-noise test length, s.")
-@click.option("--rate", "rate_hz", type=click.IntRange(256, 4096), default=1024, show_default=True,
-              help="Loop rate, Hz.")
+@click.option(
+    "--rig",
+    "rig_kind",
+    type=click.Choice(["sim-shake-table", "sim-actuator-mr"]),
+    required=True,
+    help="Rig to identify (simulated rigs; hardware via the agent).",
+)
+@click.option(
+    "--duration",
+    type=click.FloatRange(5.0, 600.0),
+    default=60.0,
+    show_default=True,
+    help="White-noise test length, s.",
+)
+@click.option(
+    "--rate",
+    "rate_hz",
+    type=click.IntRange(256, 4096),
+    default=1024,
+    show_default=True,
+    help="Loop rate, Hz.",
+)
 @click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True)
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
-              help="Write the identification (model + fit quality) as JSON.")
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Write the identification (model + fit quality) as JSON.",
+)
 def identify(rig_kind: str, duration: float, rate_hz: int, seed: int, out: Path | None) -> None:
     """Identify a rig's command-to-displacement model from a band-limited white-noise test.
 

@@ -68,8 +68,9 @@ class Optimizer(ABC):
 
     name: str = "base"
 
-    def __init__(self, bounds: dict[str, tuple[float, float]], settings: dict[str, Any],
-                 seed: int) -> None:
+    def __init__(
+        self, bounds: dict[str, tuple[float, float]], settings: dict[str, Any], seed: int
+    ) -> None:
         self.bounds = {k: (float(lo), float(hi)) for k, (lo, hi) in bounds.items()}
         self.settings = dict(settings)
         self.seed = int(seed)

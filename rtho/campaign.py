@@ -1,0 +1,186 @@
+"""OPT-SIM and any in-process study: ask -> one test per candidate and record -> score -> tell.
+
+`run_campaign(spec, evaluate)` runs a whole study in this process: the optimizer the spec names
+proposes a generation, every candidate is tested under every record of the spec (`evaluate`
+receives a `TestTask` and returns that test's metrics dict, e.g. from `rtho.rths.loop.run_test`),
+each candidate is scored over its records with `rtho.objectives.score_candidate` and the
+generation is told back, until the optimizer's own stop rule fires or the next generation would
+take the test count past `spec.max_tests`.
+
+The generation bookkeeping lives in small pure functions (`tasks_for_generation`,
+`score_generation`, `generation_history`, `generation_fits`) that the server's study engine
+reuses, so a study run through the server reaches the same optimum as `rtho optimize`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from rtho.optimizers import make_optimizer
+from rtho.optimizers.base import Evaluation, Optimizer, finite_or_none
+from rtho.spec import StudySpec, per_test_seed
+
+
+@dataclass(frozen=True)
+class TestTask:
+    """One test of a study: a candidate design under one record."""
+
+    __test__ = False  # not a pytest test class
+
+    generation: int
+    candidate_index: int
+    record_index: int
+    params: dict[str, float]
+    record_id: str
+    scale: float
+    seed: int
+
+
+@dataclass
+class CampaignResult:
+    """Outcome of a campaign."""
+
+    best: Evaluation | None
+    n_tests: int
+    n_generations: int
+    history: list[list[dict[str, Any]]]
+    stop_reason: str
+    optimizer_state: dict[str, Any] = field(default_factory=dict)
+
+
+def tests_per_generation(spec: StudySpec, batch_size: int) -> int:
+    """Number of tests a generation of `batch_size` candidates needs (one per record)."""
+    assert spec.records is not None
+    return batch_size * len(spec.records)
+
+
+def generation_fits(spec: StudySpec, n_tests_done: int, batch_size: int) -> bool:
+    """May a generation of `batch_size` candidates run without exceeding `spec.max_tests`?"""
+    if spec.max_tests is None:
+        return True
+    return n_tests_done + tests_per_generation(spec, batch_size) <= spec.max_tests
+
+
+def tasks_for_generation(
+    spec: StudySpec, generation: int, batch: Sequence[dict[str, float]]
+) -> list[TestTask]:
+    """Every test of a generation, candidate-major: (candidate 0, record 0), (0, 1), ..."""
+    assert spec.records is not None
+    tasks: list[TestTask] = []
+    for c, params in enumerate(batch):
+        for r, record in enumerate(spec.records):
+            tasks.append(
+                TestTask(
+                    generation=generation,
+                    candidate_index=c,
+                    record_index=r,
+                    params={k: float(v) for k, v in params.items()},
+                    record_id=record.id,
+                    scale=float(record.scale),
+                    seed=per_test_seed(spec.optimizer.seed, generation, c, r),
+                )
+            )
+    return tasks
+
+
+def score_generation(
+    spec: StudySpec,
+    batch: Sequence[dict[str, float]],
+    metrics: Sequence[Sequence[dict[str, Any]]],
+) -> list[Evaluation]:
+    """Score each candidate over its records; `metrics[c][r]` is candidate c under record r.
+
+    Uses `rtho.objectives.score_candidate(params, per_record_metrics, drift_limit_m)`: objective
+    = max over records of peak_abs_acc, feasible iff max peak_drift <= the drift limit.
+    """
+    assert spec.records is not None and spec.constraint is not None
+    if len(metrics) != len(batch):
+        raise ValueError(f"metrics for {len(metrics)} candidates, batch has {len(batch)}")
+    score_candidate = importlib.import_module("rtho.objectives").score_candidate
+    out: list[Evaluation] = []
+    for c, (params, per_record) in enumerate(zip(batch, metrics, strict=True)):
+        if len(per_record) != len(spec.records):
+            raise ValueError(
+                f"candidate {c}: metrics for {len(per_record)} records, "
+                f"the study has {len(spec.records)}"
+            )
+        out.append(score_candidate(dict(params), list(per_record), spec.constraint.limit_m))
+    return out
+
+
+def group_metrics(
+    tasks: Sequence[TestTask], results: Sequence[dict[str, Any]], batch_size: int, n_records: int
+) -> list[list[dict[str, Any]]]:
+    """Arrange per-task metrics (any order, matched by index) as `metrics[candidate][record]`."""
+    grid: list[list[dict[str, Any] | None]] = [[None] * n_records for _ in range(batch_size)]
+    for task, result in zip(tasks, results, strict=True):
+        grid[task.candidate_index][task.record_index] = result
+    missing = [(c, r) for c in range(batch_size) for r in range(n_records) if grid[c][r] is None]
+    if missing:
+        raise ValueError(f"missing test metrics for (candidate, record) {missing}")
+    return [[m for m in row if m is not None] for row in grid]
+
+
+def generation_history(evaluations: Sequence[Evaluation]) -> list[dict[str, Any]]:
+    """The history entry of one generation: {params, objective, feasible} per candidate."""
+    return [
+        {
+            "params": dict(ev.params),
+            "objective": finite_or_none(ev.objective),
+            "feasible": bool(ev.feasible),
+        }
+        for ev in evaluations
+    ]
+
+
+def run_campaign(
+    spec: StudySpec,
+    evaluate: Callable[[TestTask], dict[str, Any]],
+    on_generation: Callable[[int, Evaluation | None, int], None] | None = None,
+    optimizer: Optimizer | None = None,
+) -> CampaignResult:
+    """Run a study in-process until the optimizer stops or `spec.max_tests` would be exceeded.
+
+    `on_generation(generation, best_so_far, n_tests)` is called after each tell (progress; for
+    checkpoints pass your own `optimizer` and read its `state_dict()` there). Pass `optimizer`
+    (e.g. from `optimizer_from_state`) to resume a campaign; generations are then numbered from
+    its `iteration`, so per-test seeds continue.
+    """
+    assert spec.records is not None
+    opt = optimizer if optimizer is not None else make_optimizer(spec.optimizer, spec.bounds)
+    n_records = len(spec.records)
+    history: list[list[dict[str, Any]]] = []
+    n_tests = 0
+    n_generations = 0
+    stop_reason: str | None = opt.stop_reason
+    while not opt.done:
+        batch = opt.ask()
+        if not batch:
+            stop_reason = opt.stop_reason or "optimizer_empty_batch"
+            break
+        if not generation_fits(spec, n_tests, len(batch)):
+            stop_reason = "max_tests"
+            break
+        generation = opt.iteration
+        tasks = tasks_for_generation(spec, generation, batch)
+        results = [evaluate(task) for task in tasks]
+        n_tests += len(tasks)
+        metrics = group_metrics(tasks, results, len(batch), n_records)
+        evaluations = score_generation(spec, batch, metrics)
+        opt.tell(evaluations)
+        n_generations += 1
+        history.append(generation_history(evaluations))
+        if on_generation is not None:
+            on_generation(generation, opt.best, n_tests)
+        stop_reason = opt.stop_reason
+    return CampaignResult(
+        best=opt.best,
+        n_tests=n_tests,
+        n_generations=n_generations,
+        history=history,
+        stop_reason=stop_reason or "unknown",
+        optimizer_state=opt.state_dict(),
+    )

@@ -1,0 +1,17 @@
+"""REST routers of the RTHO server, one module per concern (see docs/ARCHITECTURE.md)."""
+
+from __future__ import annotations
+
+from server.api import agents, events, identifications, records, studies, tests, tokens
+
+ROUTERS = [
+    tokens.router,
+    studies.router,
+    tests.router,
+    records.router,
+    agents.router,
+    identifications.router,
+    events.router,
+]
+
+__all__ = ["ROUTERS"]

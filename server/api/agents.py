@@ -1,0 +1,75 @@
+"""Rig agents: list, register and claim the next test."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+from fastapi.responses import Response
+from pydantic import BaseModel, Field
+from sqlalchemy import select
+
+from rtho.spec import required_rig_kind
+from server.api.deps import AgentPrincipal, State, Viewer
+from server.models import Agent
+
+router = APIRouter(prefix="/api/agents", tags=["agents"])
+
+RIG_KINDS = sorted(
+    {"numerical"}
+    | {
+        required_rig_kind(c, m)
+        for c in ("two-story", "five-story-mr")
+        for m in ("rths", "hardware")
+    }
+)
+
+
+class RegisterBody(BaseModel):
+    """An agent: its name, the rig kind it serves and free-form capabilities."""
+
+    name: str = Field(min_length=1, max_length=200)
+    rig_kind: str
+    capabilities: dict[str, Any] = Field(default_factory=dict)
+
+    def model_post_init(self, _: Any) -> None:
+        if self.rig_kind not in RIG_KINDS:
+            raise ValueError(f"rig_kind must be one of {RIG_KINDS}")
+
+
+@router.get("")
+def list_agents(_: Viewer, state: State) -> list[dict[str, Any]]:
+    """Registered agents with their rig kind and last heartbeat."""
+    with state.db.read_session() as session:
+        rows = session.execute(select(Agent).order_by(Agent.id)).scalars()
+        return [
+            {
+                "id": a.id,
+                "name": a.name,
+                "rig_kind": a.rig_kind,
+                "capabilities": a.capabilities,
+                "registered_at": a.registered_at.isoformat(),
+                "last_heartbeat_at": a.last_heartbeat_at.isoformat()
+                if a.last_heartbeat_at
+                else None,
+            }
+            for a in rows
+        ]
+
+
+@router.post("/register")
+def register(body: RegisterBody, principal: AgentPrincipal, state: State) -> dict[str, int]:
+    """Register; the same name and rig kind get the same id back."""
+    agent_id = state.engine.register_agent(
+        body.name, body.rig_kind, body.capabilities, principal.user_id
+    )
+    return {"agent_id": agent_id}
+
+
+@router.post("/{agent_id}/claim", response_model=None)
+def claim(agent_id: int, principal: AgentPrincipal, state: State) -> dict[str, Any] | Response:
+    """The next test for this agent's rig kind (200), or 204 when there is none."""
+    job = state.engine.claim(agent_id, principal.user_id)
+    if job is None:
+        return Response(status_code=204)
+    return job

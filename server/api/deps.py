@@ -1,0 +1,130 @@
+"""Shared FastAPI dependencies: app state, bearer-token authentication, roles, rate limit."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+from fastapi import Depends, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+
+from server.auth import Principal, allows, authenticate
+from server.blobs import BlobStore
+from server.config import Settings
+from server.db import Database
+from server.engine import Engine
+from server.events import EventBus
+
+
+class RateLimiter:
+    """Sliding one-minute window of request times per token (in-process)."""
+
+    def __init__(self, per_minute: int) -> None:
+        self.per_minute = per_minute
+        self._lock = threading.Lock()
+        self._hits: dict[int, deque[float]] = {}
+
+    def check(self, key: int) -> float | None:
+        """Record a request; return seconds to wait if over the limit, else None."""
+        if self.per_minute <= 0:
+            return None
+        now = time.monotonic()
+        with self._lock:
+            hits = self._hits.setdefault(key, deque())
+            while hits and now - hits[0] > 60.0:
+                hits.popleft()
+            if len(hits) >= self.per_minute:
+                return max(0.0, 60.0 - (now - hits[0]))
+            hits.append(now)
+        return None
+
+
+@dataclass
+class AppState:
+    """Everything a request needs; one per app (no module-level globals)."""
+
+    settings: Settings
+    db: Database
+    blobs: BlobStore
+    bus: EventBus
+    engine: Engine
+    limiter: RateLimiter
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def get_state(request: Request) -> AppState:
+    """The AppState of the app serving this request."""
+    return request.app.state.rtho
+
+
+def _token_of(request: Request) -> str | None:
+    header = request.headers.get("authorization", "")
+    if header.lower().startswith("bearer "):
+        return header[7:].strip()
+    if request.method == "GET":
+        # EventSource and plain download links cannot set headers.
+        return request.query_params.get("token")
+    return None
+
+
+def require(role: str) -> Callable[..., Principal]:
+    """Dependency: an authenticated caller allowed to act as `role` (401 / 403 / 429)."""
+
+    def dependency(request: Request, state: Annotated[AppState, Depends(get_state)]) -> Principal:
+        token = _token_of(request)
+        if not token:
+            raise HTTPException(
+                401,
+                "missing bearer token (Authorization: Bearer <token>)",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+        with state.db.read_session() as session:
+            principal = authenticate(session, token)
+        if principal is None:
+            raise HTTPException(
+                401, "invalid or revoked token", headers={"WWW-Authenticate": "Bearer"}
+            )
+        wait = state.limiter.check(principal.token_id)
+        if wait is not None:
+            raise HTTPException(
+                429,
+                f"rate limit of {state.limiter.per_minute} requests per minute exceeded",
+                headers={"Retry-After": str(int(wait) + 1)},
+            )
+        if not allows(principal.role, role):
+            raise HTTPException(403, f"role {principal.role!r} may not do this ({role} needed)")
+        return principal
+
+    return dependency
+
+
+def validation_error(
+    exc: ValidationError, prefix: tuple[str | int, ...] = ("body",)
+) -> RequestValidationError:
+    """A pydantic error as FastAPI's 422, with `loc` prefixed (JSON-safe: no input/ctx)."""
+    errors = [
+        {"type": e["type"], "loc": [*prefix, *e["loc"]], "msg": e["msg"]}
+        for e in exc.errors(include_url=False, include_context=False, include_input=False)
+    ]
+    return RequestValidationError(errors)
+
+
+def field_error(
+    loc: list[str | int], msg: str, kind: str = "value_error"
+) -> RequestValidationError:
+    """A single 422 error naming a field."""
+    return RequestValidationError([{"type": kind, "loc": loc, "msg": msg}])
+
+
+State = Annotated[AppState, Depends(get_state)]
+Viewer = Annotated[Principal, Depends(require("viewer"))]
+Operator = Annotated[Principal, Depends(require("operator"))]
+Admin = Annotated[Principal, Depends(require("admin"))]
+AgentPrincipal = Annotated[Principal, Depends(require("agent"))]
+AgentOrOperator = Annotated[Principal, Depends(require("agent_or_operator"))]
+ViewerOrAgent = Annotated[Principal, Depends(require("viewer_or_agent"))]

@@ -1,0 +1,232 @@
+"""Studies: create (validated StudySpec), list, inspect, and pause / resume / stop."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Body, HTTPException
+from pydantic import BaseModel, ValidationError
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from rtho.optimizers.base import Evaluation, better
+from rtho.spec import StudySpec
+from server.api.deps import Operator, State, Viewer, validation_error
+from server.engine import decode_json
+from server.models import Candidate, Record, Result, Study, TestJob
+
+router = APIRouter(prefix="/api/studies", tags=["studies"])
+
+
+class PauseRequest(BaseModel):
+    """How to pause: deferred (in-flight tests finish) or immediate (they are stopped)."""
+
+    mode: Literal["deferred", "immediate"] = "deferred"
+
+
+def _progress(session: Session, study: Study) -> dict[str, int]:
+    done = session.execute(
+        select(func.count())
+        .select_from(TestJob)
+        .where(TestJob.study_id == study.id, TestJob.status.in_(("done", "failed")))
+    ).scalar_one()
+    return {"done": int(done), "total": int(study.tests_total)}
+
+
+def study_summary(session: Session, study: Study) -> dict[str, Any]:
+    """The list form of a study."""
+    return {
+        "id": study.id,
+        "name": study.name,
+        "case": study.case,
+        "mode": study.mode,
+        "rig_kind": study.rig_kind,
+        "status": study.status,
+        "pause_mode": study.pause_mode,
+        "generation": study.generation,
+        "progress": _progress(session, study),
+        "best": study.best,
+        "stop_reason": study.stop_reason,
+        "created_at": study.created_at.isoformat(),
+        "updated_at": study.updated_at.isoformat(),
+    }
+
+
+def study_detail(session: Session, study: Study) -> dict[str, Any]:
+    """The full form: summary + spec + optimizer summary."""
+    state = decode_json(study.optimizer_state) if study.optimizer_state else {}
+    return {
+        **study_summary(session, study),
+        "spec": study.spec,
+        "optimizer": {
+            "name": state.get("name"),
+            "iteration": state.get("iteration"),
+            "n_told": state.get("n_told"),
+            "stop_reason": state.get("stop_reason"),
+        },
+    }
+
+
+def _study(session: Session, study_id: int) -> Study:
+    study = session.get(Study, study_id)
+    if study is None:
+        raise HTTPException(404, f"study {study_id} not found")
+    return study
+
+
+@router.post("", status_code=201)
+def create_study(
+    data: Annotated[dict[str, Any], Body(description="a StudySpec")], _: Operator, state: State
+) -> dict[str, Any]:
+    """Validate the spec (422 names the field), store it and start the study."""
+    with state.db.read_session() as session:
+        record_ids = list(session.execute(select(Record.id)).scalars())
+    try:
+        spec = StudySpec.model_validate(
+            data, context={"record_ids": record_ids, "allow_files": False}
+        )
+    except ValidationError as exc:
+        raise validation_error(exc) from exc
+    study_id = state.engine.create_study(spec)
+    with state.db.read_session() as session:
+        return study_detail(session, _study(session, study_id))
+
+
+@router.get("")
+def list_studies(_: Viewer, state: State) -> list[dict[str, Any]]:
+    """All studies, newest first."""
+    with state.db.read_session() as session:
+        studies = session.execute(select(Study).order_by(Study.id.desc())).scalars()
+        return [study_summary(session, s) for s in studies]
+
+
+@router.get("/{study_id}")
+def get_study(study_id: int, _: Viewer, state: State) -> dict[str, Any]:
+    """One study with its spec, status, generation and best."""
+    with state.db.read_session() as session:
+        return study_detail(session, _study(session, study_id))
+
+
+@router.get("/{study_id}/candidates")
+def candidates(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
+    """Every candidate of the study, by generation and index."""
+    with state.db.read_session() as session:
+        _study(session, study_id)
+        rows = session.execute(
+            select(Candidate)
+            .where(Candidate.study_id == study_id)
+            .order_by(Candidate.generation, Candidate.index)
+        ).scalars()
+        return [
+            {
+                "id": c.id,
+                "generation": c.generation,
+                "index": c.index,
+                "params": c.params,
+                "objective": c.objective,
+                "feasible": c.feasible,
+                "violation": c.violation,
+                "status": c.status,
+                "reason": c.reason,
+            }
+            for c in rows
+        ]
+
+
+@router.get("/{study_id}/tests")
+def tests(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
+    """Every test of the study with its status and server-computed metrics."""
+    with state.db.read_session() as session:
+        _study(session, study_id)
+        rows = session.execute(
+            select(TestJob, Result)
+            .outerjoin(Result, Result.test_id == TestJob.id)
+            .where(TestJob.study_id == study_id)
+            .order_by(TestJob.id)
+        ).all()
+        return [
+            {
+                "id": t.id,
+                "candidate_id": t.candidate_id,
+                "generation": t.generation,
+                "candidate_index": t.candidate_index,
+                "record_index": t.record_index,
+                "record_id": t.record_id,
+                "scale": t.scale,
+                "seed": t.seed,
+                "params": t.params,
+                "status": t.status,
+                "attempts": t.attempts,
+                "agent_id": t.agent_id,
+                "fail_reason": t.fail_reason,
+                "result_status": r.status if r else None,
+                "metrics": r.metrics if r else None,
+            }
+            for t, r in rows
+        ]
+
+
+@router.get("/{study_id}/history")
+def history(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
+    """Per scored generation: positions, objectives, feasibility and the best so far."""
+    with state.db.read_session() as session:
+        _study(session, study_id)
+        rows = list(
+            session.execute(
+                select(Candidate)
+                .where(Candidate.study_id == study_id, Candidate.status.in_(("scored", "failed")))
+                .order_by(Candidate.generation, Candidate.index)
+            ).scalars()
+        )
+    out: list[dict[str, Any]] = []
+    best: Evaluation | None = None
+    for gen in sorted({c.generation for c in rows}):
+        cands = [c for c in rows if c.generation == gen]
+        for c in cands:
+            ev = Evaluation(
+                params=c.params,
+                objective=c.objective if c.objective is not None else float("inf"),
+                feasible=bool(c.feasible),
+                violation=c.violation or 0.0,
+            )
+            if c.status == "scored" and better(ev, best):
+                best = ev
+        out.append(
+            {
+                "generation": gen,
+                "positions": [c.params for c in cands],
+                "objectives": [c.objective for c in cands],
+                "feasible": [c.feasible for c in cands],
+                "best": None
+                if best is None
+                else {
+                    "params": best.params,
+                    "objective": best.objective,
+                    "feasible": best.feasible,
+                },
+            }
+        )
+    return out
+
+
+@router.post("/{study_id}/pause")
+def pause(
+    study_id: int, body: PauseRequest | None = None, *, _: Operator, state: State
+) -> dict[str, Any]:
+    """Deferred or immediate pause (409 if the study cannot pause now)."""
+    state.engine.pause(study_id, (body or PauseRequest()).mode)
+    return get_study(study_id, _, state)
+
+
+@router.post("/{study_id}/resume")
+def resume(study_id: int, _: Operator, state: State) -> dict[str, Any]:
+    """Continue a paused study exactly where its optimizer stood."""
+    state.engine.resume(study_id)
+    return get_study(study_id, _, state)
+
+
+@router.post("/{study_id}/stop")
+def stop(study_id: int, _: Operator, state: State) -> dict[str, Any]:
+    """Stop for good: in-flight tests are told to stop, queued ones cancelled."""
+    state.engine.stop(study_id)
+    return get_study(study_id, _, state)

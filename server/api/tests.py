@@ -1,0 +1,154 @@
+"""Tests (jobs): inspect, download channels, and the agent's heartbeat / result / interrupted."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile
+from fastapi.responses import PlainTextResponse, Response
+from pydantic import BaseModel, Field, ValidationError
+from sqlalchemy import select
+
+from rtho.channels import Channels
+from server.api.deps import AgentPrincipal, AppState, State, Viewer, field_error
+from server.client import ResultMeta
+from server.engine import json_safe
+from server.models import Result, TestJob
+
+router = APIRouter(prefix="/api/tests", tags=["tests"])
+
+
+class LeaseBody(BaseModel):
+    """The lease token of a claimed test."""
+
+    lease_token: str = Field(min_length=1, max_length=200)
+
+
+class InterruptedBody(LeaseBody):
+    """Why the agent stopped the test early."""
+
+    reason: str = Field(default="interrupted", max_length=2000)
+
+
+def _result(state: AppState, test_id: int) -> tuple[TestJob, Result | None]:
+    with state.db.read_session() as session:
+        test = session.get(TestJob, test_id)
+        if test is None:
+            raise HTTPException(404, f"test {test_id} not found")
+        result = session.execute(
+            select(Result).where(Result.test_id == test_id)
+        ).scalar_one_or_none()
+        return test, result
+
+
+@router.get("/{test_id}")
+def get_test(test_id: int, _: Viewer, state: State) -> dict[str, Any]:
+    """The test and its result (server metrics, tracking, timing, safety events)."""
+    test, result = _result(state, test_id)
+    out: dict[str, Any] = {
+        "id": test.id,
+        "study_id": test.study_id,
+        "candidate_id": test.candidate_id,
+        "generation": test.generation,
+        "candidate_index": test.candidate_index,
+        "record_index": test.record_index,
+        "record_id": test.record_id,
+        "scale": test.scale,
+        "seed": test.seed,
+        "params": test.params,
+        "rig_kind": test.rig_kind,
+        "status": test.status,
+        "attempts": test.attempts,
+        "agent_id": test.agent_id,
+        "lease_expires_at": test.lease_expires_at.isoformat() if test.lease_expires_at else None,
+        "fail_reason": test.fail_reason,
+        "result": None,
+    }
+    if result is not None:
+        out["result"] = {
+            "status": result.status,
+            "reason": result.reason,
+            "metrics": result.metrics,
+            "agent_metrics": result.agent_metrics,
+            "tracking": result.tracking,
+            "timing": result.timing,
+            "safety_events": result.safety_events,
+            "channels_sha256": result.blob_sha256,
+            "bytes": result.bytes,
+            "created_at": result.created_at.isoformat(),
+        }
+    return out
+
+
+@router.get("/{test_id}/channels", response_model=None)
+def channels(
+    test_id: int,
+    *,
+    format: Literal["csv", "npz", "json"] = "json",
+    max_points: Annotated[int | None, Query(ge=2, le=1_000_000)] = None,
+    _: Viewer,
+    state: State,
+) -> Response | dict[str, Any]:
+    """Measured channels as CSV, the lossless NPZ, or JSON (decimated with max_points)."""
+    test, result = _result(state, test_id)
+    if result is None:
+        raise HTTPException(404, f"test {test_id} has no result yet (status {test.status})")
+    blob = state.blobs.get(result.blob_sha256)
+    filename = f"test-{test_id}-channels"
+    if format == "npz":
+        return Response(
+            blob,
+            media_type="application/octet-stream",
+            headers={"Content-Disposition": f'attachment; filename="{filename}.npz"'},
+        )
+    data = Channels.from_npz_bytes(blob)
+    if format == "csv":
+        return PlainTextResponse(
+            data.to_csv(),
+            media_type="text/csv",
+            headers={"Content-Disposition": f'attachment; filename="{filename}.csv"'},
+        )
+    return json_safe(data.to_json_dict(max_points=max_points))
+
+
+@router.post("/{test_id}/heartbeat")
+def heartbeat(
+    test_id: int, body: LeaseBody, principal: AgentPrincipal, state: State
+) -> dict[str, Any]:
+    """Extend the lease; answers command "stop" on an immediate pause or stop."""
+    return state.engine.heartbeat(test_id, body.lease_token, principal.user_id)
+
+
+@router.post("/{test_id}/interrupted")
+def interrupted(
+    test_id: int, body: InterruptedBody, principal: AgentPrincipal, state: State
+) -> dict[str, Any]:
+    """The agent stopped the test safely before its end: it is re-queued whole."""
+    return state.engine.interrupted(test_id, body.lease_token, body.reason, principal.user_id)
+
+
+@router.post("/{test_id}/result")
+async def result(
+    test_id: int,
+    meta: Annotated[str, Form(description="ResultMeta as JSON")],
+    channels: Annotated[UploadFile, File(description="Channels NPZ")],
+    principal: AgentPrincipal,
+    state: State,
+) -> dict[str, Any]:
+    """Upload a result: checksum verified, metrics recomputed, accepted once per lease."""
+    from starlette.concurrency import run_in_threadpool
+
+    try:
+        parsed = ResultMeta.model_validate(json.loads(meta))
+    except json.JSONDecodeError as exc:
+        raise field_error(["body", "meta"], f"meta is not valid JSON: {exc}") from exc
+    except ValidationError as exc:
+        from server.api.deps import (
+            validation_error,
+        )
+
+        raise validation_error(exc, ("body", "meta")) from exc
+    blob = await channels.read()
+    upload = await run_in_threadpool(state.engine.verify_upload, parsed.model_dump(), blob)
+    return await run_in_threadpool(state.engine.upload_result, test_id, upload, principal.user_id)

@@ -1,0 +1,48 @@
+"""Health, the caller's identity and token management (admin)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from fastapi import APIRouter
+from pydantic import BaseModel, Field
+
+import server
+from server.api.deps import Admin, State, ViewerOrAgent
+from server.auth import create_token, list_tokens
+
+router = APIRouter(prefix="/api", tags=["auth"])
+
+
+class TokenRequest(BaseModel):
+    """A new token: holder name and role."""
+
+    name: str = Field(min_length=1, max_length=200)
+    role: Literal["viewer", "operator", "admin", "agent"]
+
+
+@router.get("/health")
+def health() -> dict[str, str]:
+    """Liveness: no authentication."""
+    return {"status": "ok", "version": server.__version__}
+
+
+@router.get("/me")
+def me(principal: ViewerOrAgent) -> dict[str, str]:
+    """Who am I: name and role of the token."""
+    return {"name": principal.name, "role": principal.role}
+
+
+@router.post("/tokens", status_code=201)
+def new_token(body: TokenRequest, _: Admin, state: State) -> dict[str, str]:
+    """Create a token (shown only in this answer)."""
+    with state.db.session() as session:
+        token = create_token(session, body.name, body.role)
+    return {"token": token, "name": body.name, "role": body.role}
+
+
+@router.get("/tokens")
+def tokens(_: Admin, state: State) -> list[dict[str, Any]]:
+    """Token holders (never the secrets)."""
+    with state.db.read_session() as session:
+        return list_tokens(session)

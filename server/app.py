@@ -1,0 +1,183 @@
+"""The FastAPI application factory: `create_app(settings)`; no module-level engine or app.
+
+It opens the database (refusing a stale schema with a message naming `rtho db upgrade`), wires
+the routers, the body-size limit (413, from Content-Length and while reading), CORS (closed unless
+RTHO_CORS_ORIGINS lists origins), the static dashboard (`frontend/` at `/`, assets at `/static/`)
+and Plotly.js from the installed plotly package at `/static/plotly.min.js`. The lifespan recovers
+expired leases and reconciles every active study at start, then keeps recovering leases every
+`recover_seconds` in a background task.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from starlette.concurrency import run_in_threadpool
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+import server
+from server.api import ROUTERS
+from server.api.deps import AppState, RateLimiter
+from server.blobs import BlobError, BlobStore
+from server.config import Settings
+from server.db import Database, check_schema
+from server.engine import Engine, EngineError
+from server.events import EventBus
+from server.queue import QueueError
+
+log = logging.getLogger("rtho.server")
+
+
+class _TooLarge(HTTPException):
+    def __init__(self, limit: int) -> None:
+        super().__init__(
+            413, f"request body larger than the limit of {limit} bytes (RTHO_MAX_UPLOAD_BYTES)"
+        )
+
+
+class BodyLimitMiddleware:
+    """Refuse bodies above `max_bytes`: early from Content-Length, else while streaming."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for key, value in scope.get("headers", []):
+            if key == b"content-length" and value.isdigit() and int(value) > self.max_bytes:
+                await JSONResponse({"detail": _TooLarge(self.max_bytes).detail}, status_code=413)(
+                    scope, receive, send
+                )
+                return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge(self.max_bytes)
+            return message
+
+        await self.app(scope, limited, send)
+
+
+def _plotly_js() -> Path | None:
+    try:
+        import plotly
+    except ImportError:
+        return None
+    path = Path(plotly.__file__).parent / "package_data" / "plotly.min.js"
+    return path if path.is_file() else None
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the RTHO application for `settings` (default: from the environment)."""
+    settings = settings or Settings.from_env()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    db = Database(settings.url)
+    check_schema(db.engine, settings.url)
+    bus = EventBus()
+    blobs = BlobStore(settings.data_dir / "blobs")
+    state = AppState(
+        settings=settings,
+        db=db,
+        blobs=blobs,
+        bus=bus,
+        engine=Engine(db, blobs, settings, bus),
+        limiter=RateLimiter(settings.rate_limit_per_min),
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await run_in_threadpool(state.engine.startup)
+
+        async def recover_loop() -> None:
+            while True:
+                await asyncio.sleep(settings.recover_seconds)
+                try:
+                    await run_in_threadpool(state.engine.recover)
+                except Exception:  # keep the loop alive; the next round retries
+                    log.exception("lease recovery failed")
+
+        task = asyncio.create_task(recover_loop())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            db.dispose()
+
+    app = FastAPI(
+        title="RTHO",
+        version=server.__version__,
+        lifespan=lifespan,
+        description="Real-time hybrid optimization: studies, tests and rig agents.",
+    )
+    app.state.rtho = state
+    for router in ROUTERS:
+        app.include_router(router)
+
+    @app.exception_handler(EngineError)
+    async def _engine_error(_: Request, exc: EngineError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=exc.status)
+
+    @app.exception_handler(QueueError)
+    async def _queue_error(_: Request, exc: QueueError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=exc.status)
+
+    @app.exception_handler(BlobError)
+    async def _blob_error(_: Request, exc: BlobError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=500)
+
+    plotly_js = _plotly_js()
+
+    @app.get("/static/plotly.min.js", include_in_schema=False, response_model=None)
+    def plotly_route() -> Response:
+        if plotly_js is None:
+            raise HTTPException(404, "plotly is not installed")
+        return FileResponse(plotly_js, media_type="text/javascript")
+
+    frontend = Path(settings.frontend_dir)
+
+    @app.get("/", include_in_schema=False, response_model=None)
+    def index() -> Response:
+        page = frontend / "index.html"
+        if not page.is_file():
+            return JSONResponse(
+                {
+                    "detail": f"dashboard not found at {page}; the API is at /api "
+                    "and its documentation at /docs"
+                },
+                status_code=404,
+            )
+        return FileResponse(page, media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=frontend, check_dir=False), name="static")
+
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    return app
+
+
+__all__ = ["create_app"]

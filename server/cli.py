@@ -1,0 +1,151 @@
+"""Server commands of the `rtho` console script: `serve`, `db upgrade`, `token create|list`.
+
+`rtho.cli` loads these lazily, so `rtho optimize` never imports FastAPI or SQLAlchemy.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from server.config import Settings
+
+_URL_HELP = (
+    "Database URL, e.g. sqlite:///rtho-data/rtho.db or "
+    "postgresql+psycopg://user@host/db (default: RTHO_DATABASE_URL, else a SQLite file "
+    "in the data directory)."
+)
+_DATA_HELP = "Directory for measured channels and the default SQLite file (RTHO_DATA_DIR)."
+
+
+def _settings(database_url: str | None, data_dir: Path | None, **extra: object) -> Settings:
+    return Settings.from_env(database_url=database_url, data_dir=data_dir, **extra)
+
+
+@click.command()
+@click.option(
+    "--host",
+    default=None,
+    help="Address to listen on (RTHO_HOST, default 127.0.0.1; "
+    "use 0.0.0.0 to accept rig agents from other machines).",
+)
+@click.option("--port", type=int, default=None, help="Port (RTHO_PORT, default 8000).")
+@click.option("--database-url", default=None, help=_URL_HELP)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help=_DATA_HELP)
+@click.option(
+    "--upgrade/--no-upgrade",
+    default=False,
+    help="Apply database migrations before starting (otherwise a stale schema stops "
+    "the server with a message).",
+)
+def serve(
+    host: str | None,
+    port: int | None,
+    database_url: str | None,
+    data_dir: Path | None,
+    upgrade: bool,
+) -> None:
+    """Run the RTHO server: REST API under /api, dashboard at /, API docs at /docs.
+
+    Rig agents connect to this server to pull tests. Create tokens first with
+    `rtho token create --name NAME --role operator|agent|viewer|admin`.
+    """
+    import uvicorn
+
+    from server.db import SchemaError, check_schema, make_engine
+    from server.db import upgrade as do_upgrade
+
+    settings = _settings(database_url, data_dir, host=host, port=port)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    if upgrade:
+        do_upgrade(settings.url)
+    engine = make_engine(settings.url)
+    try:
+        check_schema(engine, settings.url)
+    except SchemaError as exc:
+        raise click.ClickException(str(exc)) from exc
+    finally:
+        engine.dispose()
+    from server.app import create_app
+
+    click.echo(
+        f"RTHO server on http://{settings.host}:{settings.port} "
+        f"(dashboard /, API docs /docs, data in {settings.data_dir})"
+    )
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+
+
+@click.group()
+def db() -> None:
+    """Database maintenance."""
+
+
+@db.command("upgrade")
+@click.option("--database-url", default=None, help=_URL_HELP)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help=_DATA_HELP)
+def db_upgrade(database_url: str | None, data_dir: Path | None) -> None:
+    """Create or migrate the database schema to this version of RTHO (safe to repeat)."""
+    from server.db import head_revision, upgrade
+
+    settings = _settings(database_url, data_dir)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    upgrade(settings.url)
+    click.echo(f"database at revision {head_revision()}")
+
+
+@click.group()
+def token() -> None:
+    """API tokens (each has a role: viewer, operator, admin or agent)."""
+
+
+@token.command("create")
+@click.option("--name", required=True, help="Who or what holds the token (e.g. 'rig-1', 'alice').")
+@click.option(
+    "--role",
+    required=True,
+    type=click.Choice(["viewer", "operator", "admin", "agent"]),
+    help="viewer reads; operator also runs studies; admin also manages tokens; "
+    "agent is for rig agents.",
+)
+@click.option("--database-url", default=None, help=_URL_HELP)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help=_DATA_HELP)
+def token_create(name: str, role: str, database_url: str | None, data_dir: Path | None) -> None:
+    """Create a token and print it once (it is stored only as a salted hash)."""
+    from server.auth import create_token
+    from server.db import Database, check_schema
+
+    settings = _settings(database_url, data_dir)
+    database = Database(settings.url)
+    try:
+        check_schema(database.engine, settings.url)
+        with database.session() as session:
+            secret = create_token(session, name, role)
+    except RuntimeError as exc:
+        raise click.ClickException(str(exc)) from exc
+    finally:
+        database.dispose()
+    click.echo(secret)
+
+
+@token.command("list")
+@click.option("--database-url", default=None, help=_URL_HELP)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help=_DATA_HELP)
+def token_list(database_url: str | None, data_dir: Path | None) -> None:
+    """List token holders and roles (never the tokens)."""
+    from server.auth import list_tokens
+    from server.db import Database, check_schema
+
+    settings = _settings(database_url, data_dir)
+    database = Database(settings.url)
+    try:
+        check_schema(database.engine, settings.url)
+        with database.read_session() as session:
+            rows = list_tokens(session)
+    except RuntimeError as exc:
+        raise click.ClickException(str(exc)) from exc
+    finally:
+        database.dispose()
+    for row in rows:
+        state = " (revoked)" if row["revoked"] else ""
+        click.echo(f"{row['id']:>4}  {row['name']:<24} {row['role']:<9} {row['created_at']}{state}")

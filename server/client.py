@@ -1,0 +1,321 @@
+"""Typed httpx client for the RTHO REST API (docs/ARCHITECTURE.md, "REST API").
+
+Used by the rig agent, the CLI and scripts. It imports only httpx, pydantic and the standard
+library. Every 4xx/5xx answer raises `ApiError(status, detail)`; transport failures (server down,
+timeouts) propagate as `httpx.TransportError` so that callers such as the agent outbox can retry.
+
+    client = RthoClient("http://127.0.0.1:8000", token="...")
+    agent_id = client.register_agent("rig-1", "numerical")
+    job = client.claim(agent_id)          # Job | None
+    reply = client.heartbeat(job.test_id, job.lease_token)
+    client.upload_result(job.test_id, ResultMeta(lease_token=job.lease_token, ...), npz_bytes)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import httpx
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class ApiError(Exception):
+    """An HTTP error answer from the server: status code and the server's `detail`."""
+
+    def __init__(self, status: int, detail: Any) -> None:
+        self.status = status
+        self.detail = detail
+        super().__init__(f"HTTP {status}: {detail}")
+
+
+class JobRecord(BaseModel):
+    """The ground motion a job runs: id, name, sample time (s) and acceleration (m/s²)."""
+
+    model_config = ConfigDict(extra="allow")
+    id: str
+    name: str
+    dt: float
+    acceleration: list[float]
+
+
+class Job(BaseModel):
+    """A claimed test (the job payload of docs/ARCHITECTURE.md)."""
+
+    model_config = ConfigDict(extra="allow")
+    test_id: int
+    lease_token: str
+    lease_seconds: float
+    study_id: int
+    case: str
+    mode: str
+    rig_kind: str
+    params: dict[str, float]
+    record: JobRecord
+    scale: float
+    rate_hz: int
+    seed: int
+    options: dict[str, Any] = Field(default_factory=dict)
+    generation: int = 0
+    candidate_index: int = 0
+    record_index: int = 0
+    attempt: int = 1
+    lease_expires_at: str | None = None
+
+
+class HeartbeatReply(BaseModel):
+    """Answer to a heartbeat: new lease expiry (ISO 8601 UTC) and "continue" or "stop"."""
+
+    model_config = ConfigDict(extra="allow")
+    lease_expires_at: str
+    command: Literal["continue", "stop"]
+
+
+class ResultMeta(BaseModel):
+    """The `meta` part of a result upload."""
+
+    model_config = ConfigDict(extra="allow")
+    lease_token: str
+    status: Literal["completed", "aborted", "refused", "interrupted"] = "completed"
+    reason: str | None = None
+    metrics: dict[str, Any] = Field(default_factory=dict)
+    tracking: dict[str, Any] = Field(default_factory=dict)
+    timing: dict[str, Any] = Field(default_factory=dict)
+    safety_events: list[dict[str, Any]] = Field(default_factory=list)
+    channels_sha256: str | None = None
+
+
+class RthoClient:
+    """Synchronous client for every RTHO endpoint. Use as a context manager or call close()."""
+
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        timeout: float = 30.0,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.base_url = base_url.rstrip("/")
+        self._http = httpx.Client(
+            base_url=self.base_url, headers=headers, timeout=timeout, transport=transport
+        )
+
+    # -- plumbing -------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Close the underlying connection pool."""
+        self._http.close()
+
+    def __enter__(self) -> RthoClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        response = self._http.request(method, path, **kwargs)
+        if response.status_code >= 400:
+            try:
+                detail = response.json().get("detail", response.text)
+            except (ValueError, AttributeError):
+                detail = response.text
+            raise ApiError(response.status_code, detail)
+        return response
+
+    def _json(self, method: str, path: str, **kwargs: Any) -> Any:
+        return self._request(method, path, **kwargs).json()
+
+    # -- service --------------------------------------------------------------------------------
+
+    def health(self) -> dict[str, Any]:
+        """GET /api/health: {"status": "ok", "version"}."""
+        return self._json("GET", "/api/health")
+
+    def me(self) -> dict[str, Any]:
+        """GET /api/me: the caller's {"name", "role"}."""
+        return self._json("GET", "/api/me")
+
+    def create_token(self, name: str, role: str) -> dict[str, Any]:
+        """POST /api/tokens (admin): {"token", "name", "role"}; the token is shown only once."""
+        return self._json("POST", "/api/tokens", json={"name": name, "role": role})
+
+    def list_tokens(self) -> list[dict[str, Any]]:
+        """GET /api/tokens (admin): names, roles and creation times (never the tokens)."""
+        return self._json("GET", "/api/tokens")
+
+    # -- studies --------------------------------------------------------------------------------
+
+    def create_study(self, spec: dict[str, Any]) -> dict[str, Any]:
+        """POST /api/studies (operator): validate the StudySpec and start the study."""
+        return self._json("POST", "/api/studies", json=spec)
+
+    def list_studies(self) -> list[dict[str, Any]]:
+        """GET /api/studies."""
+        return self._json("GET", "/api/studies")
+
+    def get_study(self, study_id: int) -> dict[str, Any]:
+        """GET /api/studies/{id}: status, spec, generation, best, progress."""
+        return self._json("GET", f"/api/studies/{study_id}")
+
+    def candidates(self, study_id: int) -> list[dict[str, Any]]:
+        """GET /api/studies/{id}/candidates."""
+        return self._json("GET", f"/api/studies/{study_id}/candidates")
+
+    def tests(self, study_id: int) -> list[dict[str, Any]]:
+        """GET /api/studies/{id}/tests."""
+        return self._json("GET", f"/api/studies/{study_id}/tests")
+
+    def history(self, study_id: int) -> list[dict[str, Any]]:
+        """GET /api/studies/{id}/history: per generation positions, objectives, best so far."""
+        return self._json("GET", f"/api/studies/{study_id}/history")
+
+    def pause(
+        self, study_id: int, mode: Literal["deferred", "immediate"] = "deferred"
+    ) -> dict[str, Any]:
+        """POST /api/studies/{id}/pause; 409 (ApiError) if the study cannot pause now."""
+        return self._json("POST", f"/api/studies/{study_id}/pause", json={"mode": mode})
+
+    def resume(self, study_id: int) -> dict[str, Any]:
+        """POST /api/studies/{id}/resume."""
+        return self._json("POST", f"/api/studies/{study_id}/resume")
+
+    def stop(self, study_id: int) -> dict[str, Any]:
+        """POST /api/studies/{id}/stop."""
+        return self._json("POST", f"/api/studies/{study_id}/stop")
+
+    # -- tests ----------------------------------------------------------------------------------
+
+    def get_test(self, test_id: int) -> dict[str, Any]:
+        """GET /api/tests/{id}: the test and its result."""
+        return self._json("GET", f"/api/tests/{test_id}")
+
+    def channels(
+        self,
+        test_id: int,
+        format: Literal["npz", "csv", "json"] = "npz",
+        max_points: int | None = None,
+    ) -> bytes | str | dict[str, Any]:
+        """GET /api/tests/{id}/channels: NPZ bytes, CSV text or a JSON dict."""
+        params: dict[str, Any] = {"format": format}
+        if max_points is not None:
+            params["max_points"] = max_points
+        response = self._request("GET", f"/api/tests/{test_id}/channels", params=params)
+        if format == "npz":
+            return response.content
+        if format == "csv":
+            return response.text
+        return response.json()
+
+    # -- records --------------------------------------------------------------------------------
+
+    def list_records(self) -> list[dict[str, Any]]:
+        """GET /api/records: catalog and uploaded ground motions."""
+        return self._json("GET", "/api/records")
+
+    def get_record(self, record_id: str, preview: bool = False) -> dict[str, Any]:
+        """GET /api/records/{id} (with `preview` the acceleration, decimated)."""
+        params = {"preview": 1} if preview else {}
+        return self._json("GET", f"/api/records/{record_id}", params=params)
+
+    def upload_record(
+        self, file: str | Path | tuple[str, bytes], name: str | None = None
+    ) -> dict[str, Any]:
+        """POST /api/records (operator): an AT2 or two-column CSV file, path or (filename, bytes)."""
+        if isinstance(file, tuple):
+            filename, content = file
+        else:
+            filename, content = Path(file).name, Path(file).read_bytes()
+        data = {"name": name} if name else {}
+        return self._json("POST", "/api/records", files={"file": (filename, content)}, data=data)
+
+    # -- agents ---------------------------------------------------------------------------------
+
+    def list_agents(self) -> list[dict[str, Any]]:
+        """GET /api/agents."""
+        return self._json("GET", "/api/agents")
+
+    def register_agent(
+        self, name: str, rig_kind: str, capabilities: dict[str, Any] | None = None
+    ) -> int:
+        """POST /api/agents/register (agent): returns the agent id (same name → same id)."""
+        body = {"name": name, "rig_kind": rig_kind, "capabilities": capabilities or {}}
+        return int(self._json("POST", "/api/agents/register", json=body)["agent_id"])
+
+    def claim(self, agent_id: int) -> Job | None:
+        """POST /api/agents/{id}/claim: the next job for this agent's rig kind, or None (204)."""
+        response = self._request("POST", f"/api/agents/{agent_id}/claim")
+        if response.status_code == 204:
+            return None
+        return Job.model_validate(response.json())
+
+    def heartbeat(self, test_id: int, lease_token: str) -> HeartbeatReply:
+        """POST /api/tests/{id}/heartbeat: extend the lease; 409 if the lease was lost."""
+        body = {"lease_token": lease_token}
+        return HeartbeatReply.model_validate(
+            self._json("POST", f"/api/tests/{test_id}/heartbeat", json=body)
+        )
+
+    def upload_result(
+        self, test_id: int, meta: ResultMeta | dict[str, Any], npz_bytes: bytes
+    ) -> dict[str, Any]:
+        """POST /api/tests/{id}/result: multipart `meta` JSON + `channels` NPZ.
+
+        Fills `channels_sha256` when missing. A repeated identical upload answers 200 with
+        `"duplicate": true`; a stale lease token raises ApiError(409).
+        """
+        data = meta.model_dump() if isinstance(meta, ResultMeta) else dict(meta)
+        if not data.get("channels_sha256"):
+            data["channels_sha256"] = hashlib.sha256(npz_bytes).hexdigest()
+        files = {"channels": ("channels.npz", npz_bytes, "application/octet-stream")}
+        return self._json(
+            "POST", f"/api/tests/{test_id}/result", data={"meta": json.dumps(data)}, files=files
+        )
+
+    def report_interrupted(self, test_id: int, lease_token: str, reason: str) -> dict[str, Any]:
+        """POST /api/tests/{id}/interrupted: the test is re-queued whole."""
+        body = {"lease_token": lease_token, "reason": reason}
+        return self._json("POST", f"/api/tests/{test_id}/interrupted", json=body)
+
+    # -- identifications ------------------------------------------------------------------------
+
+    def latest_identification(self, rig_kind: str) -> dict[str, Any] | None:
+        """GET /api/identifications?rig_kind=&latest=1: newest {id, rig_kind, model, created_at}."""
+        rows = self._json("GET", "/api/identifications", params={"rig_kind": rig_kind, "latest": 1})
+        return rows[0] if rows else None
+
+    def list_identifications(self, rig_kind: str | None = None) -> list[dict[str, Any]]:
+        """GET /api/identifications (newest first)."""
+        params = {"rig_kind": rig_kind} if rig_kind else {}
+        return self._json("GET", "/api/identifications", params=params)
+
+    def upload_identification(self, rig_kind: str, model: dict[str, Any]) -> dict[str, Any]:
+        """POST /api/identifications (agent or operator): store a plant identification."""
+        return self._json(
+            "POST", "/api/identifications", json={"rig_kind": rig_kind, "model": model}
+        )
+
+    # -- events ---------------------------------------------------------------------------------
+
+    def events(self, study_id: int | None = None) -> Iterator[dict[str, Any]]:
+        """GET /api/events (SSE): yield {"id", "event", "data"} dicts until the stream closes."""
+        params = {"study_id": study_id} if study_id is not None else {}
+        with self._http.stream("GET", "/api/events", params=params, timeout=None) as response:
+            if response.status_code >= 400:
+                response.read()
+                raise ApiError(response.status_code, response.text)
+            current: dict[str, Any] = {}
+            for line in response.iter_lines():
+                if not line:
+                    if "data" in current:
+                        yield current
+                    current = {}
+                elif line.startswith(":"):
+                    continue
+                else:
+                    key, _, value = line.partition(":")
+                    value = value.lstrip(" ")
+                    current[key] = json.loads(value) if key == "data" else value

@@ -1,0 +1,744 @@
+"""The study engine: state machine, generations, scoring and optimizer state, all in the DB.
+
+State machine (literal table `TRANSITIONS`, in the manner of bluesky's RunEngine):
+
+    created  -> running | failed
+    running  -> pausing | stopping | completed | failed
+    pausing  -> paused | running (resume cancels the pause) | stopping | failed
+    paused   -> running | stopping | failed
+    stopping -> stopped | failed
+    completed, stopped, failed: terminal
+
+An illegal transition raises `IllegalTransition` (HTTP 409).
+
+- Deferred pause: no new tests are handed out (claims take only `running` studies); tests in
+  flight finish and are accounted; when none is claimed any more the study is `paused`.
+- Immediate pause: heartbeats answer `command: "stop"`; the agent stops safely and reports
+  `/interrupted`; the test goes back to the queue whole (its attempt is refunded, it is never
+  counted half-done); when none is claimed the study is `paused`.
+- Stop: like an immediate pause, then queued tests are `cancelled` and the study is `stopped`
+  with its best so far.
+- Failed: an error while advancing a generation (e.g. a corrupted channels blob) rolls back
+  only the advance (a savepoint), keeps the accepted result and moves the study to `failed`
+  with the error as its `stop_reason`.
+- Resume: `running` again; the optimizer state, candidates and tests are all in the database,
+  so the study continues exactly where it stood (also after a server restart).
+
+When the last test of the current generation is finished, `_advance` recomputes every test's
+metrics from the stored channels (`rtho.objectives.test_metrics`), scores the candidates with
+`rtho.campaign.score_generation` (so `score_candidate` with the spec's drift limit), tells the
+optimizer, asks the next batch and persists the optimizer state, the scores and the next
+generation's candidates and tests in the same transaction as the upload that finished the
+generation. That transaction holds the study row lock (PostgreSQL `SELECT ... FOR UPDATE`;
+SQLite serialises writers with `BEGIN IMMEDIATE`), so several server processes never advance a
+study twice. The stop rules are those of `rtho.campaign.run_campaign`: the optimizer's own rule,
+an empty batch, or the next generation not fitting in `spec.max_tests`.
+
+Tests that never give a measurement count as "no measurement": a test that failed (its lease
+expired on `max_attempts` claims) or whose result is `aborted` / `refused` gets non-finite
+metrics, which `score_candidate` turns into an infeasible evaluation with
+`INVALID_OBJECTIVE` / `INVALID_VIOLATION` (it can never beat a measured design). The candidate's
+`reason` says why.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from rtho.campaign import generation_fits, score_generation, tasks_for_generation
+from rtho.channels import Channels, ChannelsFormatError
+from rtho.objectives import test_metrics
+from rtho.optimizers import make_optimizer, optimizer_from_state
+from rtho.optimizers.base import Optimizer, finite_or_none
+from rtho.spec import StudySpec
+from server import queue
+from server.blobs import BlobStore
+from server.config import Settings
+from server.db import Database
+from server.events import EventBus, emit
+from server.models import Agent, Candidate, Record, Result, Study, TestJob, utcnow
+
+TRANSITIONS: dict[str, tuple[str, ...]] = {
+    "created": ("running", "failed"),
+    "running": ("pausing", "stopping", "completed", "failed"),
+    "pausing": ("paused", "running", "stopping", "failed"),
+    "paused": ("running", "stopping", "failed"),
+    "stopping": ("stopped", "failed"),
+    "completed": (),
+    "stopped": (),
+    "failed": (),
+}
+ACTIVE = ("running", "pausing", "paused", "stopping")
+
+log = logging.getLogger("rtho.engine")
+
+
+class EngineError(Exception):
+    """Base of engine errors; `status` is the HTTP status."""
+
+    status = 400
+
+
+class IllegalTransition(EngineError):
+    """The requested state change is not in TRANSITIONS (HTTP 409)."""
+
+    status = 409
+
+
+class StudyNotFound(EngineError):
+    """No such study (HTTP 404)."""
+
+    status = 404
+
+
+# -- JSON that survives PostgreSQL (no NaN / Infinity in json columns) -------------------------
+
+
+def encode_json(value: Any) -> Any:
+    """Replace non-finite floats by {"__float__": "inf" | "-inf" | "nan"}, recursively."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return {"__float__": repr(value)}
+    if isinstance(value, dict):
+        return {k: encode_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [encode_json(v) for v in value]
+    if isinstance(value, np.generic):
+        return encode_json(value.item())
+    return value
+
+
+def decode_json(value: Any) -> Any:
+    """Inverse of `encode_json`."""
+    if isinstance(value, dict):
+        if set(value) == {"__float__"}:
+            return float(value["__float__"])
+        return {k: decode_json(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [decode_json(v) for v in value]
+    return value
+
+
+def json_safe(value: Any) -> Any:
+    """Non-finite floats become None (for metrics shown to users)."""
+    if isinstance(value, float | np.floating):
+        return float(value) if math.isfinite(float(value)) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def evaluation_json(ev: Any) -> dict[str, Any] | None:
+    """Evaluation → JSON dict for `studies.best`."""
+    if ev is None:
+        return None
+    return {
+        "params": dict(ev.params),
+        "objective": finite_or_none(ev.objective),
+        "feasible": bool(ev.feasible),
+        "violation": finite_or_none(ev.violation),
+    }
+
+
+def study_spec(study: Study) -> StudySpec:
+    """The validated StudySpec of a stored study."""
+    ids = [r["id"] for r in study.spec.get("records") or []]
+    return StudySpec.model_validate(study.spec, context={"record_ids": ids, "allow_files": False})
+
+
+def load_ground_motion(session: Session, record_id: str) -> tuple[str, float, np.ndarray]:
+    """(name, dt, acceleration m/s²) of an uploaded or catalog record."""
+    record = session.get(Record, record_id)
+    if record is not None:
+        return record.name, record.dt, np.frombuffer(record.acceleration, dtype="<f8").copy()
+    from rtho.catalog import load_record
+
+    gm = load_record(record_id)
+    return gm.name, float(gm.dt), np.asarray(gm.acc, dtype=np.float64)
+
+
+@dataclass
+class Upload:
+    """A verified result upload, ready for the transaction."""
+
+    meta: dict[str, Any]
+    blob: bytes
+    metrics: dict[str, Any]
+
+
+class Engine:
+    """Runs studies on top of the database; holds no state that matters between requests."""
+
+    def __init__(
+        self, db: Database, blobs: BlobStore, settings: Settings, bus: EventBus | None = None
+    ) -> None:
+        self.db = db
+        self.blobs = blobs
+        self.settings = settings
+        self.bus = bus or EventBus()
+
+    # -- helpers --------------------------------------------------------------------------------
+
+    def _lock_study(self, session: Session, study_id: int) -> Study:
+        study = session.execute(
+            select(Study).where(Study.id == study_id).with_for_update()
+        ).scalar_one_or_none()
+        if study is None:
+            raise StudyNotFound(f"study {study_id} not found")
+        return study
+
+    def _transition(
+        self, session: Session, study: Study, new: str, reason: str | None = None
+    ) -> None:
+        allowed = TRANSITIONS[study.status]
+        if new not in allowed:
+            options = ", ".join(allowed) or "none (terminal state)"
+            raise IllegalTransition(
+                f"study {study.id} is {study.status}: cannot go to {new} (allowed: {options})"
+            )
+        old = study.status
+        study.status = new
+        study.updated_at = utcnow()
+        if new in ("completed", "stopped", "failed"):
+            study.stop_reason = reason
+        emit(
+            session,
+            "study.status",
+            study.id,
+            {"from": old, "to": new, "reason": reason, "pause_mode": study.pause_mode},
+        )
+
+    def _claimed_count(self, session: Session, study_id: int) -> int:
+        return int(
+            session.execute(
+                select(func.count())
+                .select_from(TestJob)
+                .where(TestJob.study_id == study_id, TestJob.status == queue.CLAIMED)
+            ).scalar_one()
+        )
+
+    def _insert_generation(
+        self,
+        session: Session,
+        study: Study,
+        spec: StudySpec,
+        generation: int,
+        batch: list[dict[str, float]],
+    ) -> None:
+        candidates: list[Candidate] = []
+        for index, params in enumerate(batch):
+            cand = Candidate(
+                study_id=study.id,
+                generation=generation,
+                index=index,
+                params={k: float(v) for k, v in params.items()},
+                status="pending",
+            )
+            session.add(cand)
+            candidates.append(cand)
+        session.flush()
+        tasks = tasks_for_generation(spec, generation, batch)
+        for task in tasks:
+            session.add(
+                TestJob(
+                    study_id=study.id,
+                    candidate_id=candidates[task.candidate_index].id,
+                    generation=generation,
+                    candidate_index=task.candidate_index,
+                    record_index=task.record_index,
+                    record_id=task.record_id,
+                    scale=task.scale,
+                    seed=task.seed,
+                    params=dict(task.params),
+                    rig_kind=study.rig_kind,
+                    status=queue.QUEUED,
+                    attempts=0,
+                    created_at=utcnow(),
+                )
+            )
+        study.generation = generation
+        emit(
+            session,
+            "generation.started",
+            study.id,
+            {"generation": generation, "candidates": len(batch), "tests": len(tasks)},
+        )
+
+    def _finish_tests_count(self, session: Session, study_id: int) -> int:
+        return int(
+            session.execute(
+                select(func.count())
+                .select_from(TestJob)
+                .where(TestJob.study_id == study_id, TestJob.status.in_((queue.DONE, queue.FAILED)))
+            ).scalar_one()
+        )
+
+    def _complete(self, session: Session, study: Study, opt: Optimizer, reason: str) -> None:
+        study.best = evaluation_json(opt.best)
+        self._transition(session, study, "completed", reason)
+        emit(session, "study.completed", study.id, {"best": study.best, "reason": reason})
+
+    # -- studies --------------------------------------------------------------------------------
+
+    def create_study(self, spec: StudySpec) -> int:
+        """Store a validated spec, ask the first generation and start the study."""
+        opt = make_optimizer(spec.optimizer, spec.bounds)
+        with self.db.session() as session:
+            study = Study(
+                name=spec.name,
+                case=spec.case,
+                mode=spec.mode,
+                rig_kind=spec.rig_kind,
+                spec=spec.model_dump(mode="json"),
+                status="created",
+                generation=0,
+                tests_total=0,
+                created_at=utcnow(),
+                updated_at=utcnow(),
+            )
+            session.add(study)
+            session.flush()
+            emit(
+                session,
+                "study.created",
+                study.id,
+                {"name": spec.name, "case": spec.case, "mode": spec.mode},
+            )
+            self._transition(session, study, "running")
+            self._start_generation(session, study, spec, opt)
+            study_id = study.id
+        self.bus.notify()
+        return study_id
+
+    def _start_generation(
+        self, session: Session, study: Study, spec: StudySpec, opt: Optimizer
+    ) -> None:
+        """Ask the next batch and queue it, or complete the study (run_campaign's rules)."""
+        if opt.done:
+            study.optimizer_state = encode_json(opt.state_dict())
+            self._complete(session, study, opt, opt.stop_reason or "optimizer done")
+            return
+        batch = opt.ask()
+        if not batch:
+            study.optimizer_state = encode_json(opt.state_dict())
+            self._complete(session, study, opt, opt.stop_reason or "optimizer_empty_batch")
+            return
+        done = self._finish_tests_count(session, study.id)
+        if not generation_fits(spec, done, len(batch)):
+            study.optimizer_state = encode_json(opt.state_dict())
+            self._complete(session, study, opt, "max_tests")
+            return
+        generation = opt.iteration
+        self._insert_generation(session, study, spec, generation, batch)
+        study.optimizer_state = encode_json(opt.state_dict())
+        study.tests_total = done + len(batch) * len(spec.records or [])
+
+    def pause(self, study_id: int, mode: str) -> None:
+        """Request a deferred or immediate pause."""
+        if mode not in ("deferred", "immediate"):
+            raise EngineError(f"pause mode must be 'deferred' or 'immediate', got {mode!r}")
+        with self.db.session() as session:
+            study = self._lock_study(session, study_id)
+            if study.status == "pausing" and mode == "immediate":
+                study.pause_mode = "immediate"  # escalate a deferred pause
+                emit(session, "study.pause_escalated", study.id, {"pause_mode": "immediate"})
+            else:
+                study.pause_mode = mode
+                self._transition(session, study, "pausing")
+            self._settle(session, study)
+        self.bus.notify()
+
+    def resume(self, study_id: int) -> None:
+        """Continue a paused (or pausing) study."""
+        with self.db.session() as session:
+            study = self._lock_study(session, study_id)
+            self._transition(session, study, "running")
+            study.pause_mode = None
+            self._reconcile_locked(session, study)
+        self.bus.notify()
+
+    def stop(self, study_id: int) -> None:
+        """Stop: in-flight tests are told to stop, queued ones cancelled, best kept."""
+        with self.db.session() as session:
+            study = self._lock_study(session, study_id)
+            self._transition(session, study, "stopping")
+            self._settle(session, study)
+        self.bus.notify()
+
+    def _settle(self, session: Session, study: Study) -> None:
+        """pausing → paused and stopping → stopped once no test of the study is claimed."""
+        if study.status not in ("pausing", "stopping"):
+            return
+        if self._claimed_count(session, study.id):
+            return
+        if study.status == "pausing":
+            self._transition(session, study, "paused")
+            return
+        session.execute(
+            update(TestJob)
+            .where(TestJob.study_id == study.id, TestJob.status == queue.QUEUED)
+            .values(status=queue.CANCELLED, finished_at=utcnow()),
+            execution_options={"synchronize_session": False},
+        )
+        session.execute(
+            update(Candidate)
+            .where(Candidate.study_id == study.id, Candidate.status == "pending")
+            .values(status="cancelled"),
+            execution_options={"synchronize_session": False},
+        )
+        if study.optimizer_state:
+            opt = optimizer_from_state(decode_json(study.optimizer_state))
+            study.best = evaluation_json(opt.best)
+        self._transition(session, study, "stopped", "stopped by operator")
+
+    # -- generations ----------------------------------------------------------------------------
+
+    def _metrics_of(self, session: Session, test: TestJob) -> tuple[dict[str, Any], str | None]:
+        """Server metrics of one finished test, recomputed from its stored channels."""
+        if test.status == queue.FAILED:
+            return {"peak_abs_acc": None, "peak_drift": None}, test.fail_reason or "test failed"
+        result = session.execute(select(Result).where(Result.test_id == test.id)).scalar_one()
+        if result.status != "completed":
+            why = f"test {test.id} {result.status}: {result.reason or 'no reason given'}"
+            return {"peak_abs_acc": None, "peak_drift": None}, why
+        channels = Channels.from_npz_bytes(self.blobs.get(result.blob_sha256))
+        return test_metrics(channels), None
+
+    def _advance(self, session: Session, study: Study) -> bool:
+        """Score and tell the current generation if all its tests are finished."""
+        if study.status not in ("running", "pausing", "paused"):
+            return False
+        gen = study.generation
+        unfinished = session.execute(
+            select(func.count())
+            .select_from(TestJob)
+            .where(
+                TestJob.study_id == study.id,
+                TestJob.generation == gen,
+                TestJob.status.not_in((queue.DONE, queue.FAILED)),
+            )
+        ).scalar_one()
+        if unfinished:
+            return False
+        candidates = list(
+            session.execute(
+                select(Candidate)
+                .where(Candidate.study_id == study.id, Candidate.generation == gen)
+                .order_by(Candidate.index)
+            ).scalars()
+        )
+        if not candidates or any(c.status != "pending" for c in candidates):
+            return False
+        spec = study_spec(study)
+        n_records = len(spec.records or [])
+        grid: list[list[dict[str, Any]]] = [[{} for _ in range(n_records)] for _ in candidates]
+        reasons: list[list[str]] = [[] for _ in candidates]
+        tests = session.execute(
+            select(TestJob).where(TestJob.study_id == study.id, TestJob.generation == gen)
+        ).scalars()
+        for test in tests:
+            metrics, why = self._metrics_of(session, test)
+            grid[test.candidate_index][test.record_index] = metrics
+            if why:
+                reasons[test.candidate_index].append(why)
+        batch = [dict(c.params) for c in candidates]
+        evaluations = score_generation(spec, batch, grid)
+        opt = optimizer_from_state(decode_json(study.optimizer_state))
+        opt.tell(evaluations)
+        for cand, ev, why in zip(candidates, evaluations, reasons, strict=True):
+            cand.objective = None if why else finite_or_none(ev.objective)
+            cand.feasible = bool(ev.feasible)
+            cand.violation = finite_or_none(ev.violation)
+            cand.status = "failed" if why else "scored"
+            cand.reason = "; ".join(why) if why else None
+        study.best = evaluation_json(opt.best)
+        emit(
+            session,
+            "generation.completed",
+            study.id,
+            {
+                "generation": gen,
+                "best": study.best,
+                "objectives": [c.objective for c in candidates],
+                "feasible": [c.feasible for c in candidates],
+            },
+        )
+        self._start_generation(session, study, spec, opt)
+        return True
+
+    def _reconcile_locked(self, session: Session, study: Study) -> None:
+        """Advance then settle; an error while advancing fails the study, never the upload."""
+        try:
+            with session.begin_nested():
+                self._advance(session, study)
+        except Exception as exc:  # scoring / optimizer / blob errors: record and stop the study
+            log.exception("study %s: advancing generation %s failed", study.id, study.generation)
+            session.refresh(study)
+            if "failed" in TRANSITIONS[study.status]:
+                self._transition(
+                    session,
+                    study,
+                    "failed",
+                    f"generation {study.generation}: {type(exc).__name__}: {exc}",
+                )
+            return
+        self._settle(session, study)
+
+    def reconcile(self, study_id: int) -> None:
+        """Advance / settle one study if its tests allow (idempotent)."""
+        with self.db.session() as session:
+            study = self._lock_study(session, study_id)
+            self._reconcile_locked(session, study)
+        self.bus.notify()
+
+    def startup(self) -> None:
+        """On server start: recover expired leases and reconcile every active study."""
+        self.recover()
+        with self.db.read_session() as session:
+            ids = list(session.execute(select(Study.id).where(Study.status.in_(ACTIVE))).scalars())
+        for study_id in ids:
+            self.reconcile(study_id)
+
+    def recover(self) -> int:
+        """Re-queue (or fail) tests whose lease expired; returns how many changed."""
+        with self.db.read_session() as session:
+            study_ids = queue.expired_study_ids(session)
+        changed = 0
+        for study_id in study_ids:
+            with self.db.session() as session:
+                study = self._lock_study(session, study_id)
+                moved = queue.recover_expired(session, study_id, self.settings.max_attempts)
+                for test_id, status in moved:
+                    kind = "test.failed" if status == queue.FAILED else "test.requeued"
+                    emit(session, kind, study_id, {"test_id": test_id, "reason": "lease expired"})
+                changed += len(moved)
+                self._reconcile_locked(session, study)
+        if changed:
+            self.bus.notify()
+        return changed
+
+    # -- agents ---------------------------------------------------------------------------------
+
+    def register_agent(
+        self, name: str, rig_kind: str, capabilities: dict[str, Any], user_id: int | None
+    ) -> int:
+        """Register (or re-register) an agent; the same name and rig kind keep their id."""
+        with self.db.session() as session:
+            agent = session.execute(
+                select(Agent).where(Agent.name == name, Agent.rig_kind == rig_kind)
+            ).scalar_one_or_none()
+            if agent is None:
+                agent = Agent(
+                    name=name,
+                    rig_kind=rig_kind,
+                    capabilities=capabilities,
+                    user_id=user_id,
+                    registered_at=utcnow(),
+                )
+                session.add(agent)
+            else:
+                agent.capabilities = capabilities
+                agent.user_id = user_id
+            agent.last_heartbeat_at = utcnow()
+            session.flush()
+            emit(
+                session,
+                "agent.registered",
+                None,
+                {"agent_id": agent.id, "name": name, "rig_kind": rig_kind},
+            )
+            agent_id = agent.id
+        self.bus.notify()
+        return agent_id
+
+    def claim(self, agent_id: int, user_id: int | None = None) -> dict[str, Any] | None:
+        """Hand the agent its next job (the payload of docs/ARCHITECTURE.md), or None."""
+        with self.db.session() as session:
+            agent = session.get(Agent, agent_id)
+            if agent is None:
+                raise queue.NotFound(f"agent {agent_id} not found; register first")
+            if user_id is not None and agent.user_id not in (None, user_id):
+                raise queue.NotYours(f"agent {agent_id} belongs to another token")
+            claimed = queue.claim(
+                session,
+                agent_id,
+                agent.rig_kind,
+                self.settings.lease_seconds,
+                postgres=not self.db.sqlite,
+            )
+            if claimed is None:
+                return None
+            test = session.get(TestJob, claimed.test_id)
+            assert test is not None
+            study = session.get(Study, test.study_id)
+            assert study is not None
+            name, dt, acc = load_ground_motion(session, test.record_id)
+            emit(
+                session,
+                "test.claimed",
+                study.id,
+                {"test_id": test.id, "agent_id": agent_id, "attempt": claimed.attempt},
+            )
+            job = {
+                "test_id": test.id,
+                "lease_token": claimed.lease_token,
+                "lease_seconds": self.settings.lease_seconds,
+                "lease_expires_at": claimed.lease_expires_at.isoformat(),
+                "study_id": study.id,
+                "case": study.case,
+                "mode": study.mode,
+                "rig_kind": test.rig_kind,
+                "params": dict(test.params),
+                "record": {
+                    "id": test.record_id,
+                    "name": name,
+                    "dt": dt,
+                    "acceleration": acc.tolist(),
+                },
+                "scale": test.scale,
+                "rate_hz": int(study.spec.get("rate_hz", 1024)),
+                "seed": int(test.seed),
+                "options": dict(study.spec.get("options") or {}),
+                "generation": test.generation,
+                "candidate_index": test.candidate_index,
+                "record_index": test.record_index,
+                "attempt": claimed.attempt,
+            }
+        self.bus.notify()
+        return job
+
+    def _owned(self, session: Session, test: TestJob, user_id: int | None) -> None:
+        if user_id is None or test.agent_id is None:
+            return
+        agent = session.get(Agent, test.agent_id)
+        if agent is not None and agent.user_id not in (None, user_id):
+            raise queue.NotYours(f"test {test.id} is held by another agent")
+
+    def heartbeat(
+        self, test_id: int, lease_token: str, user_id: int | None = None
+    ) -> dict[str, Any]:
+        """Extend a lease; command "stop" when the study asked for an immediate pause/stop."""
+        with self.db.session() as session:
+            test = queue.get_test(session, test_id, for_update=True)
+            self._owned(session, test, user_id)
+            study = session.get(Study, test.study_id)
+            assert study is not None
+            expires = queue.heartbeat(
+                session,
+                test,
+                lease_token,
+                self.settings.lease_seconds,
+                revive=study.status == "running",
+            )
+            stop = (
+                study.status == "stopping"
+                or (study.status == "pausing" and study.pause_mode == "immediate")
+                or study.status in ("paused", "stopped", "failed", "completed")
+            )
+        return {"lease_expires_at": expires.isoformat(), "command": "stop" if stop else "continue"}
+
+    def interrupted(
+        self, test_id: int, lease_token: str, reason: str, user_id: int | None = None
+    ) -> dict[str, Any]:
+        """The agent stopped a test before the end: re-queue it whole (or cancel on stop)."""
+        with self.db.session() as session:
+            peek = queue.get_test(session, test_id)
+            study = self._lock_study(session, peek.study_id)
+            test = queue.get_test(session, test_id, for_update=True)
+            self._owned(session, test, user_id)
+            requested = study.status == "stopping" or (
+                study.status == "pausing" and study.pause_mode == "immediate"
+            )
+            queue.release(
+                test, lease_token, refund_attempt=requested, cancel=study.status == "stopping"
+            )
+            emit(
+                session,
+                "test.interrupted",
+                study.id,
+                {"test_id": test.id, "reason": reason, "status": test.status},
+            )
+            self._settle(session, study)
+            status = test.status
+        self.bus.notify()
+        return {"test_id": test_id, "status": status}
+
+    def verify_upload(self, meta: dict[str, Any], blob: bytes) -> Upload:
+        """Check the checksum and the channels file and recompute the metrics (no DB)."""
+        import hashlib
+
+        digest = hashlib.sha256(blob).hexdigest()
+        claimed = meta.get("channels_sha256")
+        if not claimed:
+            raise queue.BadResult("meta.channels_sha256 is required")
+        if str(claimed).lower() != digest:
+            raise queue.BadResult(
+                f"meta.channels_sha256 {claimed} does not match the uploaded channels ({digest})"
+            )
+        if not meta.get("lease_token"):
+            raise queue.BadResult("meta.lease_token is required")
+        status = str(meta.get("status") or "completed")
+        if status not in ("completed", "aborted", "refused", "interrupted"):
+            raise queue.BadResult("meta.status must be completed, aborted, refused or interrupted")
+        metrics: dict[str, Any] = {}
+        if status == "completed":
+            try:
+                metrics = json_safe(test_metrics(Channels.from_npz_bytes(blob)))
+            except (ChannelsFormatError, ValueError) as exc:
+                raise queue.BadResult(f"channels: {exc}") from exc
+        return Upload(meta=meta, blob=blob, metrics=metrics)
+
+    def upload_result(
+        self, test_id: int, upload: Upload, user_id: int | None = None
+    ) -> dict[str, Any]:
+        """Accept a verified result once; the generation advances in the same transaction."""
+        if upload.meta.get("status") == "interrupted":
+            reason = str(upload.meta.get("reason") or "interrupted")
+            out = self.interrupted(test_id, str(upload.meta["lease_token"]), reason, user_id)
+            return {**out, "duplicate": False}
+        with self.db.session() as session:
+            peek = queue.get_test(session, test_id)
+            study = self._lock_study(session, peek.study_id)
+            test = queue.get_test(session, test_id, for_update=True)
+            self._owned(session, test, user_id)
+            accepted = queue.accept_result(
+                session,
+                test,
+                upload.meta,
+                upload.blob,
+                lambda data, sha: self.blobs.put(data, sha),
+                upload.metrics,
+            )
+            if not accepted.duplicate:
+                emit(
+                    session,
+                    "test.done",
+                    study.id,
+                    {
+                        "test_id": test.id,
+                        "generation": test.generation,
+                        "candidate_index": test.candidate_index,
+                        "status": upload.meta.get("status"),
+                        "metrics": {
+                            k: upload.metrics.get(k) for k in ("peak_abs_acc", "peak_drift")
+                        },
+                    },
+                )
+                session.flush()
+                self._reconcile_locked(session, study)
+            out = {
+                "test_id": test_id,
+                "status": test.status,
+                "duplicate": accepted.duplicate,
+                "channels_sha256": test.result_sha256,
+            }
+        self.bus.notify()
+        return out

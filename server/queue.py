@@ -1,0 +1,280 @@
+"""The leased job queue: claim, heartbeat, complete, interrupt and recover tests.
+
+Delivery is at least once, accounting exactly once:
+
+- `claim` is one atomic statement. PostgreSQL: a CTE `SELECT ... FOR UPDATE OF tests SKIP LOCKED`
+  feeding `UPDATE ... RETURNING`, so concurrent claimers never wait on or take the same row.
+  SQLite: the write transaction already holds the database write lock (`BEGIN IMMEDIATE`, see
+  server.db), and `UPDATE ... WHERE id = (SELECT ... LIMIT 1) RETURNING` claims one row.
+  Only tests of the agent's rig kind whose study is `running` are handed out.
+- Each claim issues a fresh random lease token and an expiry (`lease_seconds` from now, server
+  UTC clock). `heartbeat` extends it only for the current token.
+- A result is accepted once, only with the current token (`accept_result`); the same upload
+  again (same token, same sha256) is answered as a success without a second copy; any other
+  token is stale (`LeaseError`, HTTP 409).
+- `recover_expired` puts tests whose lease ran out back in the queue (the attempt counter was
+  raised at claim time); a test that has used `max_attempts` claims becomes `failed` and the
+  engine scores its candidate as infeasible ("no measurement", see server.engine).
+- A re-queued test keeps its last lease token until someone claims it again. So an agent that
+  was cut off (server down, network) and comes back before the test is re-claimed can still
+  deliver its result (its token is still the current one), or revive the lease with a heartbeat
+  while the study runs. Once re-claimed, the old token is stale: 409.
+
+These functions work on a caller's Session and never commit; server.engine wraps them in one
+transaction together with the study bookkeeping.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from server.models import Agent, Result, Study, TestJob, utcnow
+
+QUEUED, CLAIMED, DONE, FAILED, CANCELLED = "queued", "claimed", "done", "failed", "cancelled"
+FINISHED = (DONE, FAILED, CANCELLED)
+
+
+class QueueError(Exception):
+    """Base class of queue errors; `status` is the HTTP status the API answers with."""
+
+    status = 400
+
+
+class NotFound(QueueError):
+    """No such test or agent."""
+
+    status = 404
+
+
+class LeaseError(QueueError):
+    """Stale or unknown lease token, or the test is no longer claimed (HTTP 409)."""
+
+    status = 409
+
+
+class NotYours(QueueError):
+    """The agent or test belongs to another agent token (HTTP 403)."""
+
+    status = 403
+
+
+class BadResult(QueueError):
+    """A result upload that fails verification (checksum, channels file) (HTTP 422)."""
+
+    status = 422
+
+
+@dataclass(frozen=True)
+class Claimed:
+    """A freshly claimed test row and its lease."""
+
+    test_id: int
+    lease_token: str
+    lease_expires_at: datetime
+    attempt: int
+
+
+def claim(
+    session: Session, agent_id: int, rig_kind: str, lease_seconds: float, postgres: bool
+) -> Claimed | None:
+    """Atomically claim the oldest queued test of `rig_kind` in a running study (or None)."""
+    now = utcnow()
+    token = secrets.token_urlsafe(24)
+    expires = now + timedelta(seconds=lease_seconds)
+    pick = (
+        select(TestJob.id)
+        .join(Study, Study.id == TestJob.study_id)
+        .where(TestJob.status == QUEUED, TestJob.rig_kind == rig_kind, Study.status == "running")
+        .order_by(TestJob.id)
+        .limit(1)
+    )
+    values = {
+        "status": CLAIMED,
+        "agent_id": agent_id,
+        "lease_token": token,
+        "lease_expires_at": expires,
+        "claimed_at": now,
+        "attempts": TestJob.attempts + 1,
+    }
+    if postgres:
+        candidate = pick.with_for_update(skip_locked=True, of=TestJob).cte("candidate")
+        stmt = update(TestJob).where(TestJob.id == candidate.c.id)
+    else:
+        stmt = update(TestJob).where(TestJob.id == pick.scalar_subquery(), TestJob.status == QUEUED)
+    stmt = stmt.values(**values).returning(TestJob.id, TestJob.attempts)
+    row = session.execute(stmt, execution_options={"synchronize_session": False}).first()
+    session.execute(update(Agent).where(Agent.id == agent_id).values(last_heartbeat_at=now))
+    if row is None:
+        return None
+    return Claimed(test_id=row[0], lease_token=token, lease_expires_at=expires, attempt=row[1])
+
+
+def get_test(session: Session, test_id: int, for_update: bool = False) -> TestJob:
+    """The test row or NotFound."""
+    stmt = select(TestJob).where(TestJob.id == test_id)
+    if for_update:
+        stmt = stmt.with_for_update()
+    test = session.execute(stmt).scalar_one_or_none()
+    if test is None:
+        raise NotFound(f"test {test_id} not found")
+    return test
+
+
+def _check_lease(test: TestJob, lease_token: str, allow_requeued: bool = False) -> None:
+    ok_status = test.status == CLAIMED or (allow_requeued and test.status == QUEUED)
+    if not ok_status or test.lease_token is None:
+        raise LeaseError(
+            f"test {test.id} is {test.status}, not claimed: the lease is no longer "
+            "valid (it expired and the test was re-queued, or it is finished)"
+        )
+    if not secrets.compare_digest(test.lease_token, lease_token):
+        raise LeaseError(f"stale lease token for test {test.id}: it was re-claimed since")
+
+
+def heartbeat(
+    session: Session, test: TestJob, lease_token: str, lease_seconds: float, revive: bool = False
+) -> datetime:
+    """Extend the lease of a claimed test held with `lease_token`; returns the new expiry.
+
+    With `revive`, a test re-queued after its lease expired but not re-claimed since is claimed
+    again by the same holder (same token).
+    """
+    _check_lease(test, lease_token, allow_requeued=revive)
+    now = utcnow()
+    if test.status == QUEUED:
+        test.status = CLAIMED
+        test.attempts += 1
+    test.lease_expires_at = now + timedelta(seconds=lease_seconds)
+    if test.agent_id is not None:
+        session.execute(
+            update(Agent).where(Agent.id == test.agent_id).values(last_heartbeat_at=now)
+        )
+    return test.lease_expires_at
+
+
+def release(test: TestJob, lease_token: str, *, refund_attempt: bool, cancel: bool) -> None:
+    """The agent gave the test back (interrupted): re-queue it whole, or cancel it.
+
+    A test already re-queued by lease expiry (token still current) is simply released.
+    """
+    _check_lease(test, lease_token, allow_requeued=True)
+    if test.status == QUEUED:
+        refund_attempt = False  # the expiry already put it back; its claim stays counted
+    test.status = CANCELLED if cancel else QUEUED
+    test.lease_token = None
+    test.lease_expires_at = None
+    test.agent_id = None
+    if refund_attempt:
+        test.attempts = max(0, test.attempts - 1)
+
+
+@dataclass(frozen=True)
+class Accepted:
+    """Outcome of a result upload."""
+
+    test: TestJob
+    duplicate: bool
+
+
+def accept_result(
+    session: Session,
+    test: TestJob,
+    meta: dict[str, Any],
+    blob: bytes,
+    store_blob: Any,
+    metrics: dict[str, Any],
+) -> Accepted:
+    """Record the result of `test` (held with meta["lease_token"]), exactly once.
+
+    `store_blob(bytes, sha256) -> sha256` writes the channels; `metrics` are the server's own,
+    recomputed from the channels.
+    """
+    token = str(meta.get("lease_token") or "")
+    digest = hashlib.sha256(blob).hexdigest()
+    if test.status == DONE:
+        prior = session.execute(select(Result).where(Result.test_id == test.id)).scalar_one()
+        if prior.lease_token == token and test.result_sha256 == digest:
+            return Accepted(test=test, duplicate=True)
+        raise LeaseError(
+            f"test {test.id} already has a result (from another lease or with different channels)"
+        )
+    _check_lease(test, token, allow_requeued=True)
+    sha = store_blob(blob, digest)
+    now = utcnow()
+    session.add(
+        Result(
+            test_id=test.id,
+            lease_token=token,
+            status=str(meta.get("status") or "completed"),
+            reason=meta.get("reason"),
+            metrics=metrics,
+            agent_metrics=dict(meta.get("metrics") or {}),
+            tracking=dict(meta.get("tracking") or {}),
+            timing=dict(meta.get("timing") or {}),
+            safety_events=list(meta.get("safety_events") or []),
+            blob_sha256=sha,
+            bytes=len(blob),
+            created_at=now,
+        )
+    )
+    test.status = DONE
+    test.result_sha256 = sha
+    test.finished_at = now
+    test.lease_expires_at = None
+    return Accepted(test=test, duplicate=False)
+
+
+def expired_study_ids(session: Session, now: datetime | None = None) -> list[int]:
+    """Studies that have at least one claimed test whose lease ran out."""
+    now = now or utcnow()
+    rows = session.execute(
+        select(TestJob.study_id)
+        .where(TestJob.status == CLAIMED, TestJob.lease_expires_at < now)
+        .distinct()
+    ).scalars()
+    return sorted(rows)
+
+
+def recover_expired(
+    session: Session, study_id: int, max_attempts: int, now: datetime | None = None
+) -> list[tuple[int, str]]:
+    """Re-queue (or fail, after `max_attempts` claims) the expired tests of one study.
+
+    Returns (test_id, new_status) pairs. The caller holds the study lock.
+    """
+    now = now or utcnow()
+    tests = (
+        session.execute(
+            select(TestJob)
+            .where(
+                TestJob.study_id == study_id,
+                TestJob.status == CLAIMED,
+                TestJob.lease_expires_at < now,
+            )
+            .with_for_update()
+        )
+        .scalars()
+        .all()
+    )
+    changed: list[tuple[int, str]] = []
+    for test in tests:
+        if test.attempts >= max_attempts:
+            test.status = FAILED
+            test.fail_reason = (
+                f"lease expired on each of {test.attempts} attempts "
+                f"(max_attempts={max_attempts}); last agent {test.agent_id}"
+            )
+            test.finished_at = now
+            test.lease_token = None
+        else:
+            test.status = QUEUED  # keeps lease_token and agent_id until re-claimed
+        test.lease_expires_at = None
+        changed.append((test.id, test.status))
+    return changed

@@ -1,0 +1,479 @@
+"""REST API tests on SQLite and PostgreSQL: roles, validation, state machine, whole studies.
+
+A study runs to completion against a real uvicorn server with an in-test agent that computes
+each test with the real science code (`rtho.numerical.simulate_linear_case` on the processed
+record) and reaches the same best as the in-process `rtho.campaign.run_campaign`; it also does
+after the server is stopped mid-study and a new app on the same database finishes it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from rtho.campaign import TestTask, run_campaign
+from rtho.catalog import load_record
+from rtho.channels import Channels
+from rtho.ground_motions import GroundMotion, process
+from rtho.numerical import simulate_linear_case
+from rtho.objectives import test_metrics
+from rtho.spec import StudySpec
+from rtho.structures import two_story
+from server.app import create_app
+from server.auth import allows
+from server.client import ApiError, Job, ResultMeta, RthoClient
+from server.config import Settings
+
+RATE_HZ = 256  # our choice: the lowest rate the spec allows, to keep the suite fast
+
+
+def _spec_data(swarm: int = 3, iterations: int = 3, **extra: Any) -> dict[str, Any]:
+    return {
+        "name": "api test",
+        "case": "two-story",
+        "mode": "numerical",
+        "rate_hz": RATE_HZ,
+        "records": [{"id": "LA02-standin", "scale": 0.1}],
+        "optimizer": {
+            "name": "pso",
+            "seed": 3,
+            "settings": {"swarm_size": swarm, "max_iterations": iterations},
+        },
+        **extra,
+    }
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    with TestClient(create_app(settings)) as tc:
+        yield tc
+
+
+def _h(token: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
+# -- role matrix -------------------------------------------------------------------------------
+
+
+def test_role_matrix(client: TestClient, tokens: dict[str, str]) -> None:
+    study = client.post("/api/studies", json=_spec_data(), headers=_h(tokens["operator"]))
+    assert study.status_code == 201, study.text
+    sid = study.json()["id"]
+    test_id = client.get(f"/api/studies/{sid}/tests", headers=_h(tokens["viewer"])).json()[0]["id"]
+    lease = {"lease_token": "x"}
+    npz = b"0"
+    endpoints: list[tuple[str, str, dict[str, Any], str]] = [
+        ("GET", "/api/me", {}, "viewer_or_agent"),
+        ("GET", "/api/tokens", {}, "admin"),
+        ("POST", "/api/tokens", {"json": {"name": "n", "role": "viewer"}}, "admin"),
+        ("GET", "/api/studies", {}, "viewer"),
+        ("POST", "/api/studies", {"json": _spec_data()}, "operator"),
+        ("GET", f"/api/studies/{sid}", {}, "viewer"),
+        ("GET", f"/api/studies/{sid}/candidates", {}, "viewer"),
+        ("GET", f"/api/studies/{sid}/tests", {}, "viewer"),
+        ("GET", f"/api/studies/{sid}/history", {}, "viewer"),
+        ("POST", f"/api/studies/{sid}/pause", {"json": {"mode": "deferred"}}, "operator"),
+        ("POST", f"/api/studies/{sid}/resume", {}, "operator"),
+        ("GET", f"/api/tests/{test_id}", {}, "viewer"),
+        ("GET", f"/api/tests/{test_id}/channels", {}, "viewer"),
+        ("GET", "/api/records", {}, "viewer"),
+        ("GET", "/api/records/LA02-standin", {}, "viewer"),
+        (
+            "POST",
+            "/api/records",
+            {"files": {"file": ("r.csv", b"0,1\n0.01,2\n0.02,1\n")}},
+            "operator",
+        ),
+        ("GET", "/api/agents", {}, "viewer"),
+        ("POST", "/api/agents/register", {"json": {"name": "a", "rig_kind": "numerical"}}, "agent"),
+        ("POST", "/api/agents/999/claim", {}, "agent"),
+        ("POST", f"/api/tests/{test_id}/heartbeat", {"json": lease}, "agent"),
+        ("POST", f"/api/tests/{test_id}/interrupted", {"json": lease}, "agent"),
+        (
+            "POST",
+            f"/api/tests/{test_id}/result",
+            {"data": {"meta": json.dumps(lease)}, "files": {"channels": ("c.npz", npz)}},
+            "agent",
+        ),
+        ("GET", "/api/identifications?rig_kind=numerical", {}, "viewer_or_agent"),
+        (
+            "POST",
+            "/api/identifications",
+            {"json": {"rig_kind": "numerical", "model": {}}},
+            "agent_or_operator",
+        ),
+        ("GET", "/api/events/log", {}, "viewer"),
+    ]
+    for method, path, kwargs, required in endpoints:
+        anonymous = client.request(method, path, **kwargs)
+        assert anonymous.status_code == 401, (method, path, anonymous.text)
+        bad = client.request(method, path, headers=_h("rtho_nope_nope"), **kwargs)
+        assert bad.status_code == 401, (method, path)
+        for role, token in tokens.items():
+            response = client.request(method, path, headers=_h(token), **kwargs)
+            if allows(role, required):
+                assert response.status_code not in (401, 403), (role, method, path, response.text)
+            else:
+                assert response.status_code == 403, (role, method, path, response.status_code)
+    assert client.get("/api/health").json()["status"] == "ok"
+
+
+def test_rate_limit_answers_429(settings: Settings, tokens: dict[str, str]) -> None:
+    with TestClient(create_app(settings.model_copy(update={"rate_limit_per_min": 5}))) as tc:
+        codes = [tc.get("/api/me", headers=_h(tokens["viewer"])).status_code for _ in range(7)]
+    assert codes[:5] == [200] * 5 and codes[5:] == [429, 429]
+
+
+def test_upload_limit_answers_413(settings: Settings, tokens: dict[str, str]) -> None:
+    with TestClient(create_app(settings.model_copy(update={"max_upload_bytes": 2048}))) as tc:
+        big = b"0,1\n" * 2000
+        r = tc.post(
+            "/api/records", files={"file": ("big.csv", big)}, headers=_h(tokens["operator"])
+        )
+        assert r.status_code == 413
+
+        def chunks() -> Iterator[bytes]:
+            yield b"x" * 1500
+            yield b"x" * 1500
+
+        r = tc.post(
+            "/api/studies",
+            content=chunks(),
+            headers={**_h(tokens["operator"]), "Content-Type": "application/json"},
+        )
+        assert r.status_code == 413
+
+
+# -- validation --------------------------------------------------------------------------------
+
+
+def _locs(response: httpx.Response) -> list[list[Any]]:
+    assert response.status_code == 422, response.text
+    return [e["loc"] for e in response.json()["detail"]]
+
+
+def test_422_names_the_field(client: TestClient, tokens: dict[str, str]) -> None:
+    op = _h(tokens["operator"])
+    reversed_bounds = _spec_data(variables=[{"name": "cb", "lower": 100.0, "upper": 10.0}])
+    locs = _locs(client.post("/api/studies", json=reversed_bounds, headers=op))
+    assert ["body", "variables", 0] in locs
+    unknown = _spec_data(records=[{"id": "no-such-record", "scale": 0.1}])
+    r = client.post("/api/studies", json=unknown, headers=op)
+    assert ["body", "records", 0, "id"] in _locs(r) and "no-such-record" in r.text
+    nan = json.dumps(_spec_data()).replace('"scale": 0.1', '"scale": NaN')
+    r = client.post("/api/studies", content=nan, headers={**op, "Content-Type": "application/json"})
+    assert ["body", "records", 0, "scale"] in _locs(r)
+    bad_opt = _spec_data()
+    bad_opt["optimizer"]["name"] = "simulated-annealing"
+    assert ["body", "optimizer", "name"] in _locs(
+        client.post("/api/studies", json=bad_opt, headers=op)
+    )
+    bad_setting = _spec_data()
+    bad_setting["optimizer"]["settings"]["swarm_sise"] = 3
+    r = client.post("/api/studies", json=bad_setting, headers=op)
+    assert ["body", "optimizer"] in _locs(r) and "swarm_sise" in r.text
+    assert client.get("/api/studies/12345", headers=op).status_code == 404
+
+
+def test_record_upload_and_use(client: TestClient, tokens: dict[str, str]) -> None:
+    op = _h(tokens["operator"])
+    t = np.arange(0, 4, 0.01)
+    body = "\n".join(f"{ti:.2f},{0.3 * np.sin(2 * np.pi * ti):.6f}" for ti in t).encode()
+    r = client.post("/api/records", files={"file": ("quake.csv", body)}, headers=op)
+    assert r.status_code == 201, r.text
+    rec = r.json()
+    assert rec["kind"] == "upload" and rec["npts"] == t.size and abs(rec["dt"] - 0.01) < 1e-12
+    preview = client.get(f"/api/records/{rec['id']}?preview=1", headers=op).json()["preview"]
+    assert len(preview["acceleration"]) == t.size
+    ids = [x["id"] for x in client.get("/api/records", headers=op).json()]
+    assert rec["id"] in ids and "LA02-standin" in ids
+    bad = client.post("/api/records", files={"file": ("bad.csv", b"a,b\nc,d\n")}, headers=op)
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "file"]
+    spec = _spec_data(records=[{"id": rec["id"], "scale": 1.0}])
+    assert client.post("/api/studies", json=spec, headers=op).status_code == 201
+
+
+# -- state machine -----------------------------------------------------------------------------
+
+
+def test_pause_resume_stop_transitions(client: TestClient, tokens: dict[str, str]) -> None:
+    op = _h(tokens["operator"])
+    sid = client.post("/api/studies", json=_spec_data(), headers=op).json()["id"]
+    assert client.post(f"/api/studies/{sid}/resume", headers=op).status_code == 409
+    r = client.post(f"/api/studies/{sid}/pause", json={"mode": "deferred"}, headers=op)
+    assert r.status_code == 200 and r.json()["status"] == "paused"  # nothing in flight
+    again = client.post(f"/api/studies/{sid}/pause", json={"mode": "deferred"}, headers=op)
+    assert again.status_code == 409 and "paused" in again.json()["detail"]
+    bad_mode = client.post(f"/api/studies/{sid}/pause", json={"mode": "later"}, headers=op)
+    assert bad_mode.status_code == 422
+    assert client.post(f"/api/studies/{sid}/resume", headers=op).json()["status"] == "running"
+    assert client.post(f"/api/studies/{sid}/stop", headers=op).json()["status"] == "stopped"
+    for verb in ("pause", "resume", "stop"):
+        assert client.post(f"/api/studies/{sid}/{verb}", headers=op).status_code == 409
+    log = client.get(f"/api/events/log?study_id={sid}", headers=op).json()
+    moves = [(e["payload"]["from"], e["payload"]["to"]) for e in log if e["kind"] == "study.status"]
+    assert moves == [
+        ("created", "running"),
+        ("running", "pausing"),
+        ("pausing", "paused"),
+        ("paused", "running"),
+        ("running", "stopping"),
+        ("stopping", "stopped"),
+    ]
+
+
+# -- whole studies with a real server and an in-test agent -------------------------------------
+
+
+def _evaluate_channels(params: dict[str, float], gm: GroundMotion, scale: float) -> Channels:
+    return simulate_linear_case(two_story(params["cb"]), process(gm, scale, RATE_HZ), RATE_HZ)
+
+
+def _campaign_best(spec_data: dict[str, Any]) -> Any:
+    spec = StudySpec.model_validate(spec_data, context={"allow_files": False})
+
+    def evaluate(task: TestTask) -> dict[str, Any]:
+        return test_metrics(
+            _evaluate_channels(task.params, load_record(task.record_id), task.scale)
+        )
+
+    return run_campaign(spec, evaluate)
+
+
+def _run_job(client: RthoClient, job: Job) -> None:
+    rec = job.record
+    gm = GroundMotion(name=rec.name, dt=rec.dt, acc=np.asarray(rec.acceleration))
+    assert client.heartbeat(job.test_id, job.lease_token).command == "continue"
+    blob = _evaluate_channels(job.params, gm, job.scale).to_npz_bytes()
+    meta = ResultMeta(
+        lease_token=job.lease_token,
+        status="completed",
+        channels_sha256=hashlib.sha256(blob).hexdigest(),
+    )
+    out = client.upload_result(job.test_id, meta, blob)
+    assert out["duplicate"] is False
+    assert client.upload_result(job.test_id, meta, blob)["duplicate"] is True
+
+
+def _agent_loop(url: str, token: str, until: Callable[[int], bool], name: str = "rig") -> int:
+    """Claim and run tests until `until(n_done)`; returns the number run."""
+    done = 0
+    with RthoClient(url, token, timeout=30) as client:
+        agent_id = client.register_agent(name, "numerical", {"science": "numerical"})
+        idle_since = time.monotonic()
+        while not until(done):
+            job = client.claim(agent_id)
+            if job is None:
+                if time.monotonic() - idle_since > 20:
+                    break
+                time.sleep(0.05)
+                continue
+            idle_since = time.monotonic()
+            _run_job(client, job)
+            done += 1
+    return done
+
+
+def _wait_status(
+    client: RthoClient, sid: int, statuses: set[str], timeout: float = 30
+) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        study = client.get_study(sid)
+        if study["status"] in statuses:
+            return study
+        time.sleep(0.05)
+    raise AssertionError(f"study {sid} never reached {statuses}: {client.get_study(sid)}")
+
+
+def test_study_completes_with_the_campaign_optimum(
+    settings: Settings, tokens: dict[str, str]
+) -> None:
+    spec_data = _spec_data()
+    expected = _campaign_best(spec_data)
+    with LiveServerFactory(settings) as live, RthoClient(live.url, tokens["operator"]) as op:
+        sid = op.create_study(spec_data)["id"]
+        events: list[dict[str, Any]] = []
+
+        def listen() -> None:
+            with RthoClient(live.url, tokens["viewer"]) as viewer:
+                for event in viewer.events(study_id=sid):
+                    events.append(event)
+                    if event["event"] == "study.completed":
+                        return
+
+        listener = threading.Thread(target=listen, daemon=True)
+        listener.start()
+        time.sleep(0.3)
+        ran = _agent_loop(
+            live.url, tokens["agent"], lambda _: op.get_study(sid)["status"] == "completed"
+        )
+        study = _wait_status(op, sid, {"completed"})
+        listener.join(timeout=10)
+        assert ran == expected.n_tests
+        assert study["progress"] == {"done": expected.n_tests, "total": expected.n_tests}
+        assert study["best"]["params"] == pytest.approx(expected.best.params, rel=1e-12)
+        assert study["best"]["objective"] == pytest.approx(expected.best.objective, rel=1e-9)
+        history = op.history(sid)
+        got = [o for h in history for o in h["objectives"]]
+        want = [c["objective"] for gen in expected.history for c in gen]
+        assert len(history) == len(expected.history)
+        assert got == pytest.approx(want, rel=1e-9)
+        kinds = {e["event"] for e in events}
+        assert {"test.claimed", "test.done", "generation.completed", "study.completed"} <= kinds
+        first_test = op.tests(sid)[0]
+        csv = op.channels(first_test["id"], "csv")
+        assert isinstance(csv, str) and csv.startswith("t [s]")
+        npz = op.channels(first_test["id"], "npz")
+        assert isinstance(npz, bytes) and Channels.from_npz_bytes(npz).n_samples > 0
+        small = op.channels(first_test["id"], "json", max_points=100)
+        assert isinstance(small, dict) and len(small["data"]["t"]) <= 100
+        detail = op.get_test(first_test["id"])
+        assert detail["result"]["metrics"]["peak_abs_acc"] == pytest.approx(
+            first_test["metrics"]["peak_abs_acc"]
+        )
+        with pytest.raises(ApiError) as err:
+            op.pause(sid)
+        assert err.value.status == 409
+
+
+def test_restart_resume_reaches_the_same_optimum(
+    settings: Settings, tokens: dict[str, str]
+) -> None:
+    spec_data = _spec_data()
+    expected = _campaign_best(spec_data)
+    with LiveServerFactory(settings) as live, RthoClient(live.url, tokens["operator"]) as op:
+        sid = op.create_study(spec_data)["id"]
+        first = _agent_loop(live.url, tokens["agent"], lambda n: n >= 4)
+        assert first == 4
+    # The first server is gone; a fresh app on the same database finishes the study.
+    with LiveServerFactory(settings) as live, RthoClient(live.url, tokens["operator"]) as op:
+        assert op.get_study(sid)["status"] == "running"
+        rest = _agent_loop(
+            live.url,
+            tokens["agent"],
+            lambda _: op.get_study(sid)["status"] == "completed",
+            name="rig-2",
+        )
+        study = _wait_status(op, sid, {"completed"})
+    assert first + rest == expected.n_tests
+    assert study["best"]["params"] == pytest.approx(expected.best.params, rel=1e-12)
+    assert study["best"]["objective"] == pytest.approx(expected.best.objective, rel=1e-9)
+
+
+def test_immediate_pause_over_http(settings: Settings, tokens: dict[str, str]) -> None:
+    with (
+        LiveServerFactory(settings) as live,
+        RthoClient(live.url, tokens["operator"]) as op,
+        RthoClient(live.url, tokens["agent"]) as agent,
+    ):
+        sid = op.create_study(_spec_data())["id"]
+        agent_id = agent.register_agent("rig", "numerical")
+        job = agent.claim(agent_id)
+        assert job is not None and job.lease_seconds == settings.lease_seconds
+        assert op.pause(sid, "immediate")["status"] == "pausing"
+        assert agent.claim(agent_id) is None
+        assert agent.heartbeat(job.test_id, job.lease_token).command == "stop"
+        assert (
+            agent.report_interrupted(job.test_id, job.lease_token, "operator pause")["status"]
+            == "queued"
+        )
+        assert op.get_study(sid)["status"] == "paused"
+        with pytest.raises(ApiError) as err:
+            agent.heartbeat(job.test_id, job.lease_token)
+        assert err.value.status == 409
+        op.resume(sid)
+        again = agent.claim(agent_id)
+        assert again is not None and again.test_id == job.test_id
+        ident = agent.upload_identification("numerical", {"note": "identity", "gain": 1.0})
+        assert agent.latest_identification("numerical")["id"] == ident["id"]
+
+
+class LiveServerFactory:
+    """A LiveServer around a fresh app for `settings` (context manager)."""
+
+    def __init__(self, settings: Settings) -> None:
+        from conftest import LiveServer  # the integration conftest, on sys.path under pytest
+
+        self.live = LiveServer(create_app(settings))
+
+    def __enter__(self) -> Any:
+        return self.live.__enter__()
+
+    def __exit__(self, *exc: object) -> None:
+        self.live.__exit__(*exc)
+
+
+def test_dashboard_plotly_and_docs(settings: Settings) -> None:
+    settings.frontend_dir.mkdir(parents=True, exist_ok=True)
+    (settings.frontend_dir / "index.html").write_text("<html><body>RTHO</body></html>")
+    (settings.frontend_dir / "app.js").write_text("console.log('rtho');")
+    with TestClient(create_app(settings)) as tc:
+        assert "RTHO" in tc.get("/").text
+        assert tc.get("/static/app.js").status_code == 200
+        plotly = tc.get("/static/plotly.min.js")
+        assert plotly.status_code == 200 and len(plotly.content) > 100_000
+        assert tc.get("/docs").status_code == 200
+        assert "/api/studies" in tc.get("/openapi.json").json()["paths"]
+
+
+def test_cli_db_upgrade_and_tokens(database_url: str, tmp_path: Any) -> None:
+    from click.testing import CliRunner
+
+    from server.cli import db, serve, token
+
+    runner = CliRunner()
+    refused = runner.invoke(
+        serve, ["--database-url", database_url, "--data-dir", str(tmp_path / "d")]
+    )
+    assert refused.exit_code != 0 and "rtho db upgrade" in refused.output
+    assert runner.invoke(db, ["upgrade", "--database-url", database_url]).exit_code == 0
+    made = runner.invoke(
+        token, ["create", "--name", "alice", "--role", "operator", "--database-url", database_url]
+    )
+    assert made.exit_code == 0 and made.output.startswith("rtho_")
+    listed = runner.invoke(token, ["list", "--database-url", database_url])
+    assert "alice" in listed.output and "operator" in listed.output
+    assert made.output.strip() not in listed.output
+
+
+def test_agents_only_touch_their_own_tests(
+    client: TestClient, settings: Settings, tokens: dict[str, str]
+) -> None:
+    from server.auth import create_token
+    from server.db import Database
+
+    db = Database(settings.url)
+    with db.session() as session:
+        other = create_token(session, "other-rig", "agent")
+    db.dispose()
+    client.post("/api/studies", json=_spec_data(), headers=_h(tokens["operator"]))
+    mine = client.post(
+        "/api/agents/register",
+        json={"name": "mine", "rig_kind": "numerical"},
+        headers=_h(tokens["agent"]),
+    ).json()["agent_id"]
+    job = client.post(f"/api/agents/{mine}/claim", headers=_h(tokens["agent"])).json()
+    assert client.post(f"/api/agents/{mine}/claim", headers=_h(other)).status_code == 403
+    beat = client.post(
+        f"/api/tests/{job['test_id']}/heartbeat",
+        json={"lease_token": job["lease_token"]},
+        headers=_h(other),
+    )
+    assert beat.status_code == 403
+    bad_kind = client.post(
+        "/api/agents/register",
+        json={"name": "x", "rig_kind": "teleporter"},
+        headers=_h(other),
+    )
+    assert bad_kind.status_code == 422

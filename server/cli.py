@@ -78,7 +78,11 @@ def serve(
 
 @click.group()
 def db() -> None:
-    """Database maintenance."""
+    """Database maintenance: create or migrate the schema that studies and results live in.
+
+    Run `rtho db upgrade` once on a new database and after every RTHO upgrade; the server
+    refuses to start on a stale schema and says so.
+    """
 
 
 @db.command("upgrade")

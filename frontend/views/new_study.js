@@ -1,0 +1,308 @@
+// New-study page: a form pre-filled from the case (design variables and bounds, records with
+// scales, optimizer and key settings, mode, rate) or a JSON spec file; POST /api/studies and
+// show FastAPI 422 messages next to the matching field.
+
+import { api, ApiError, formatDetail } from "../api.js";
+import { canOperate } from "../session.js";
+import { el, showMessage } from "../ui.js";
+
+// Case defaults, as in rtho/spec.py CASES (seed study bounds; five-story bounds are ours).
+export const CASES = {
+  "two-story": {
+    title: "Two-story specimen, numerical base isolation (seed case 1)",
+    variables: [{ name: "cb", lower: 4.55, upper: 201.73, unit: "N·s/m" }],
+    defaultRecord: "LA02-standin",
+    defaultScale: 0.1,
+  },
+  "five-story-mr": {
+    title: "Five-story isolated building with MR damper (seed case 2)",
+    variables: [
+      { name: "eta", lower: 0.02, upper: 1.0, unit: "-" },
+      { name: "omega_f", lower: 0.5, upper: 15.0, unit: "rad/s" },
+    ],
+    defaultRecord: "LA02-standin",
+    defaultScale: 0.2,
+  },
+};
+
+// Key settings shown per optimizer (defaults from rtho/optimizers); others go in "more settings".
+const KEY_SETTINGS = {
+  pso: [["swarm_size", 5], ["max_iterations", 50]],
+  spso2011: [["swarm_size", 5], ["max_iterations", 50]],
+  grid: [["points", 5]],
+  bo: [["max_evaluations", 40], ["batch_size", 1]],
+  cmaes: [],
+};
+
+// Error slots by field path ("name", "variables.0.lower", "records.1.scale", ...).
+function fieldError(path) {
+  return el("div", { class: "field-error", "data-error-for": path, "data-testid": `error-${path}` });
+}
+
+function field(label, input, path) {
+  input.dataset.field = path;
+  return el("div", { class: "field" }, el("label", { for: input.id, text: label }), input, fieldError(path));
+}
+
+function numberInput(id, value, step = "any") {
+  return el("input", { id, "data-testid": id, type: "number", step, value, required: true });
+}
+
+export async function renderNewStudy(view) {
+  if (!canOperate()) {
+    view.append(el("p", { class: "muted", text: "Your role cannot create studies." }));
+    return;
+  }
+  let records = [];
+  try {
+    records = await api.records();
+  } catch (err) {
+    showMessage(`Could not load records: ${err.message}`);
+  }
+
+  const nameInput = el("input", { id: "study-name", "data-testid": "study-name", value: "study", required: true });
+  const caseSelect = el(
+    "select",
+    { id: "study-case", "data-testid": "study-case" },
+    Object.entries(CASES).map(([id, c]) => el("option", { value: id, text: `${id} — ${c.title}` })),
+  );
+  const varsBox = el("div", { id: "variables-box", "data-testid": "variables-box" });
+  const recordsBox = el("div", { id: "records-box", "data-testid": "records-box" });
+  const optSelect = el(
+    "select",
+    { id: "opt-name", "data-testid": "opt-name" },
+    Object.keys(KEY_SETTINGS).map((n) => el("option", { value: n, text: n })),
+  );
+  const seedInput = numberInput("opt-seed", 0, 1);
+  const settingsBox = el("div", { id: "opt-settings-box", class: "row" });
+  const moreSettings = el("textarea", { id: "opt-settings-json", "data-testid": "opt-settings-json", rows: 2, placeholder: '{"w": 0.9}' });
+  const modeSelect = el(
+    "select",
+    { id: "study-mode", "data-testid": "study-mode" },
+    ["numerical", "rths", "hardware"].map((m) => el("option", { value: m, text: m })),
+  );
+  const rateInput = numberInput("study-rate", 1024, 1);
+  const generalErrors = fieldError("");
+  generalErrors.id = "form-errors";
+
+  function renderVariables() {
+    varsBox.replaceChildren(
+      ...CASES[caseSelect.value].variables.map((v, i) =>
+        el(
+          "div",
+          { class: "row var-row", "data-variable": v.name },
+          el("span", { class: "var-name", text: `${v.name} (${v.unit})` }),
+          field("lower", numberInput(`var-${v.name}-lower`, v.lower), `variables.${i}.lower`),
+          field("upper", numberInput(`var-${v.name}-upper`, v.upper), `variables.${i}.upper`),
+          fieldError(`variables.${i}`),
+        ),
+      ),
+      fieldError("variables"),
+    );
+  }
+
+  function renderRecords() {
+    const info = CASES[caseSelect.value];
+    if (!records.length) {
+      recordsBox.replaceChildren(el("p", { class: "muted", text: "No records available." }), fieldError("records"));
+      return;
+    }
+    // The case's default record first, then the catalog and uploads in server order.
+    const ordered = [...records].sort((a, b) => (b.id === info.defaultRecord) - (a.id === info.defaultRecord));
+    recordsBox.replaceChildren(
+      ...ordered.map((r) => {
+        const checked = r.id === info.defaultRecord;
+        return el(
+          "div",
+          { class: "row record-row", "data-record-id": r.id },
+          el(
+            "label",
+            { class: "check" },
+            el("input", { type: "checkbox", class: "record-pick", "data-testid": `record-pick-${r.id}`, value: r.id, checked }),
+            ` ${r.name && r.name !== r.id ? `${r.id} — ${r.name}` : r.id}`,
+          ),
+          el("label", { class: "inline", text: "scale " },
+            el("input", { type: "number", step: "any", min: 0, class: "record-scale", "data-testid": `record-scale-${r.id}`, value: info.defaultScale })),
+          el("div", { class: "field-error record-error" }),
+        );
+      }),
+      fieldError("records"),
+    );
+  }
+
+  function renderSettings() {
+    settingsBox.replaceChildren(
+      ...KEY_SETTINGS[optSelect.value].map(([key, value]) =>
+        field(key, numberInput(`opt-${key.replaceAll("_", "-")}`, value, 1), `optimizer.settings.${key}`),
+      ),
+    );
+  }
+
+  caseSelect.addEventListener("change", () => {
+    renderVariables();
+    renderRecords();
+  });
+  optSelect.addEventListener("change", renderSettings);
+  renderVariables();
+  renderRecords();
+  renderSettings();
+
+  // Record error slots follow the order of the picked records ("records.<k>" of the spec).
+  function assignRecordPaths() {
+    let k = 0;
+    for (const row of recordsBox.querySelectorAll(".record-row")) {
+      const slot = row.querySelector(".record-error");
+      if (row.querySelector(".record-pick").checked) {
+        slot.dataset.errorFor = `records.${k}`;
+        k += 1;
+      } else delete slot.dataset.errorFor;
+    }
+  }
+
+  function buildSpec() {
+    const info = CASES[caseSelect.value];
+    const settings = {};
+    for (const [key] of KEY_SETTINGS[optSelect.value]) {
+      settings[key] = Number(document.getElementById(`opt-${key.replaceAll("_", "-")}`).value);
+    }
+    if (moreSettings.value.trim()) {
+      let extra;
+      try {
+        extra = JSON.parse(moreSettings.value);
+      } catch (err) {
+        throw new FormError("optimizer.settings", `more settings: not valid JSON (${err.message})`);
+      }
+      Object.assign(settings, extra);
+    }
+    const picked = [...recordsBox.querySelectorAll(".record-row")].filter((row) => row.querySelector(".record-pick").checked);
+    return {
+      name: nameInput.value.trim(),
+      case: caseSelect.value,
+      variables: info.variables.map((v) => ({
+        name: v.name,
+        lower: Number(document.getElementById(`var-${v.name}-lower`).value),
+        upper: Number(document.getElementById(`var-${v.name}-upper`).value),
+      })),
+      records: picked.map((row) => ({ id: row.dataset.recordId, scale: Number(row.querySelector(".record-scale").value) })),
+      optimizer: { name: optSelect.value, seed: Number(seedInput.value), settings },
+      mode: modeSelect.value,
+      rate_hz: Number(rateInput.value),
+    };
+  }
+
+  const form = el(
+    "form",
+    { id: "study-form", "data-testid": "study-form", class: "card", novalidate: true },
+    el("h1", { text: "New study" }),
+    field("Name", nameInput, "name"),
+    field("Case", caseSelect, "case"),
+    el("fieldset", {}, el("legend", { text: "Design variables and bounds" }), varsBox),
+    el("fieldset", {}, el("legend", { text: "Ground-motion records (pick one or more, each with a scale)" }), recordsBox),
+    el(
+      "fieldset",
+      {},
+      el("legend", { text: "Optimizer" }),
+      el("div", { class: "row" }, field("Algorithm", optSelect, "optimizer.name"), field("Seed", seedInput, "optimizer.seed")),
+      settingsBox,
+      field("More settings (JSON object, optional)", moreSettings, "optimizer.settings"),
+      fieldError("optimizer"),
+    ),
+    el("div", { class: "row" }, field("Mode", modeSelect, "mode"), field("Rate (Hz)", rateInput, "rate_hz")),
+    generalErrors,
+    el("button", { id: "study-submit", "data-testid": "study-submit", type: "submit", class: "primary", text: "Create study" }),
+  );
+
+  const specFile = el("input", { id: "spec-file", "data-testid": "spec-file", type: "file", accept: ".json,application/json" });
+  const specErrors = el("div", { id: "spec-errors", class: "field-error", "data-testid": "spec-errors" });
+  const specForm = el(
+    "form",
+    { id: "spec-form", "data-testid": "spec-form", class: "card" },
+    el("h2", { text: "…or upload a spec file (JSON)" }),
+    specFile,
+    el("button", { id: "spec-submit", "data-testid": "spec-submit", type: "submit", text: "Create from file" }),
+    specErrors,
+  );
+
+  form.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    clearErrors(form);
+    assignRecordPaths();
+    try {
+      const study = await api.createStudy(buildSpec());
+      showMessage(`Study ${study.id} created`, "info");
+      location.hash = `#/study/${study.id}`;
+    } catch (err) {
+      showFormErrors(form, err);
+    }
+  });
+
+  specForm.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    specErrors.replaceChildren();
+    const file = specFile.files[0];
+    if (!file) {
+      specErrors.textContent = "Pick a .json spec file first.";
+      return;
+    }
+    let spec;
+    try {
+      spec = JSON.parse(await file.text());
+    } catch (err) {
+      specErrors.textContent = `${file.name}: not valid JSON (${err.message})`;
+      return;
+    }
+    try {
+      const study = await api.createStudy(spec);
+      location.hash = `#/study/${study.id}`;
+    } catch (err) {
+      if (err instanceof ApiError && Array.isArray(err.detail)) {
+        specErrors.replaceChildren(...err.detail.map((d) => el("div", { text: `${locPath(d.loc) || "spec"}: ${d.msg}` })));
+      } else specErrors.textContent = err.message;
+    }
+  });
+
+  view.append(form, specForm);
+}
+
+class FormError extends Error {
+  constructor(path, msg) {
+    super(msg);
+    this.detail = [{ loc: ["body", ...path.split(".")], msg }];
+  }
+}
+
+function locPath(loc) {
+  const parts = (loc || []).map(String);
+  if (parts[0] === "body") parts.shift();
+  return parts.join(".");
+}
+
+function clearErrors(form) {
+  for (const slot of form.querySelectorAll(".field-error")) slot.replaceChildren();
+  for (const input of form.querySelectorAll(".invalid")) input.classList.remove("invalid");
+}
+
+// Put each {loc, msg} in the error slot whose path is the longest prefix of loc.
+function showFormErrors(form, err) {
+  const detail = err instanceof ApiError || err instanceof FormError ? err.detail : null;
+  if (!Array.isArray(detail)) {
+    showMessage(err instanceof ApiError ? `Create failed: ${formatDetail(err.detail)}` : err.message);
+    return;
+  }
+  const slots = new Map([...form.querySelectorAll("[data-error-for]")].map((s) => [s.dataset.errorFor, s]));
+  for (const d of detail) {
+    const parts = locPath(d.loc).split(".").filter(Boolean);
+    let slot = null;
+    let path = "";
+    for (let n = parts.length; n >= 0 && !slot; n -= 1) {
+      path = parts.slice(0, n).join(".");
+      slot = slots.get(path) || null;
+    }
+    slot = slot || form.querySelector("#form-errors");
+    const where = locPath(d.loc);
+    slot.append(el("div", { text: where && where !== path ? `${where}: ${d.msg}` : d.msg }));
+    const input = form.querySelector(`[data-field="${path}"]`);
+    if (input) input.classList.add("invalid");
+  }
+  showMessage("The server rejected the study; see the messages next to the fields.");
+}

@@ -1,0 +1,442 @@
+// Live study page: state and controls (pause deferred/immediate, resume, stop), best design,
+// objective history, particle positions, grid test matrix, queue, agents and events. It follows
+// GET /api/events (server-sent events) and re-reads only the parts an event affects; a slow
+// poll runs only while the stream is down.
+
+import { api, getToken } from "../api.js";
+import { canOperate } from "../session.js";
+import { brief, confirmDialog, el, emptyNote, fmt, fmtTime, plot, plotBox, showMessage } from "../ui.js";
+import { bestObjective, statusBadge } from "./studies.js";
+
+// Which controls each study state allows (server state machine, docs/ARCHITECTURE.md).
+const ALLOWED = {
+  pause: ["running"],
+  resume: ["paused"],
+  stop: ["created", "running", "pausing", "paused"],
+};
+
+// SSE kinds the dashboard listens to, and which parts of the page each one touches.
+// Unknown kinds (plain "message" events included) refresh everything.
+export const EVENT_KINDS = [
+  "study.created", "study.status", "study.completed", "study.pause_escalated",
+  "generation.started", "generation.completed",
+  "test.claimed", "test.done", "test.failed", "test.requeued", "test.interrupted",
+  "test.aborted", "test.refused", "agent.registered", "agent.heartbeat", "safety",
+];
+
+const FALLBACK_POLL_MS = 20000; // only while the event stream is down (ours)
+const REFRESH_DEBOUNCE_MS = 250;
+
+function partsFor(kind) {
+  if (kind.startsWith("agent")) return ["agents"];
+  if (kind.startsWith("test")) return ["study", "tests", "candidates", "agents"];
+  if (kind.startsWith("candidate") || kind.startsWith("generation")) return ["study", "candidates", "history", "tests"];
+  if (kind.startsWith("study")) return ["study", "tests", "candidates", "history"];
+  if (kind.startsWith("safety")) return ["study", "tests"];
+  return ["study", "candidates", "history", "tests", "agents"];
+}
+
+export async function renderStudy(view, idText) {
+  const id = Number(idText);
+  const state = { study: null, candidates: [], tests: [], history: [], agents: [], events: [] };
+  const operate = canOperate();
+
+  // -- layout -----------------------------------------------------------------------------------
+  const title = el("h1", { id: "study-title", "data-testid": "study-title", text: `Study ${id}` });
+  const statusSlot = el("span", { id: "study-status-slot" });
+  const progressText = el("span", { id: "study-progress", "data-testid": "study-progress" });
+  const generationText = el("span", { id: "study-generation", "data-testid": "study-generation" });
+  const streamState = el("span", { id: "stream-state", "data-testid": "stream-state", class: "muted", text: "connecting…" });
+  const stopReason = el("div", { id: "study-stop-reason", "data-testid": "study-stop-reason", class: "muted" });
+
+  const buttons = {
+    pauseDeferred: el("button", { id: "btn-pause-deferred", "data-testid": "btn-pause-deferred", type: "button", text: "Pause (after running tests)" }),
+    pauseImmediate: el("button", { id: "btn-pause-immediate", "data-testid": "btn-pause-immediate", type: "button", text: "Pause now" }),
+    resume: el("button", { id: "btn-resume", "data-testid": "btn-resume", type: "button", class: "primary", text: "Resume" }),
+    stop: el("button", { id: "btn-stop", "data-testid": "btn-stop", type: "button", class: "danger", text: "Stop" }),
+  };
+  const controls = operate ? el("div", { id: "study-controls", "data-testid": "study-controls", class: "controls" }, Object.values(buttons)) : null;
+
+  const bestObjectiveText = el("span", { id: "best-objective", "data-testid": "best-objective", class: "big", text: "—" });
+  const bestParams = el("span", { id: "best-params", "data-testid": "best-params" });
+  const bestFeasible = el("span", { id: "best-feasible", "data-testid": "best-feasible" });
+  const bestBox = el(
+    "section",
+    { id: "best-design", "data-testid": "best-design", class: "card" },
+    el("h2", { text: "Best design so far" }),
+    el("div", {}, "objective (peak abs. acceleration, m/s²): ", bestObjectiveText),
+    el("div", {}, "design: ", bestParams),
+    el("div", {}, bestFeasible),
+  );
+
+  const objectivePlot = plotBox("plot-objective", "objective history");
+  const positionsPlot = plotBox("plot-positions", "particle positions");
+  const matrixPlot = plotBox("plot-matrix", "test matrix");
+  const matrixCard = el("section", { class: "card wide", id: "matrix-card", hidden: true }, el("h2", { text: "Test matrix: peak acceleration per design and record" }), matrixPlot);
+
+  const queueSummary = el("div", { id: "queue-summary", "data-testid": "queue-summary", class: "chips" });
+  const testsBody = el("tbody", { id: "tests-body" });
+  const testsTable = el(
+    "table",
+    { id: "tests-table", "data-testid": "tests-table", class: "list" },
+    el("thead", {}, el("tr", {}, ["Test", "Gen.", "Cand.", "Record", "Status", "Attempts", "Agent", "Peak acc. m/s²", "Peak drift m"].map((h) => el("th", { text: h })))),
+    testsBody,
+  );
+  const agentsBody = el("tbody", { id: "agents-body" });
+  const agentsTable = el(
+    "table",
+    { id: "agents-table", "data-testid": "agents-table", class: "list" },
+    el("thead", {}, el("tr", {}, ["Agent", "Rig kind", "Last heartbeat"].map((h) => el("th", { text: h })))),
+    agentsBody,
+  );
+  const safetyLog = el("ul", { id: "safety-log", "data-testid": "safety-log", class: "log safety" });
+  const eventsLog = el("ul", { id: "events-log", "data-testid": "events-log", class: "log" });
+
+  view.append(
+    el(
+      "section",
+      { class: "page-head study-head" },
+      title,
+      el("div", { class: "meta" }, statusSlot, " ", progressText, " ", generationText, " ", streamState),
+      controls,
+      stopReason,
+    ),
+    el(
+      "div",
+      { class: "grid" },
+      bestBox,
+      el("section", { class: "card" }, el("h2", { text: "Queue" }), queueSummary, el("h3", { text: "Agents" }), el("div", { class: "table-wrap" }, agentsTable)),
+      el("section", { class: "card wide" }, el("h2", { text: "Objective history" }), objectivePlot),
+      el("section", { class: "card wide" }, el("h2", { text: "Particle positions" }), positionsPlot),
+      matrixCard,
+      el("section", { class: "card wide" }, el("h2", { text: "Tests" }), el("div", { class: "table-wrap scroll" }, testsTable)),
+      el("section", { class: "card" }, el("h2", { text: "Safety messages" }), safetyLog),
+      el("section", { class: "card" }, el("h2", { text: "Events" }), eventsLog),
+    ),
+  );
+
+  // -- controls -----------------------------------------------------------------------------------
+  async function act(label, question, call) {
+    if (!(await confirmDialog(question))) return;
+    try {
+      await call();
+      showMessage(`${label}: requested`, "info");
+    } catch (err) {
+      showMessage(`${label} failed: ${err.message}`);
+    }
+    refresh(["study"]);
+  }
+  if (operate) {
+    buttons.pauseDeferred.addEventListener("click", () =>
+      act("Pause", "Pause the study after the running tests finish (deferred)?", () => api.pause(id, "deferred")));
+    buttons.pauseImmediate.addEventListener("click", () =>
+      act("Pause now", "Pause immediately? Running tests are stopped safely and re-run on resume.", () => api.pause(id, "immediate")));
+    buttons.resume.addEventListener("click", () => act("Resume", "Resume the study?", () => api.resume(id)));
+    buttons.stop.addEventListener("click", () =>
+      act("Stop", "Stop the study for good? It cannot be resumed.", () => api.stop(id)));
+  }
+
+  // -- rendering ------------------------------------------------------------------------------------
+  const varNames = () => (state.study?.spec?.variables || []).map((v) => v.name);
+  const recordIds = () => (state.study?.spec?.records || []).map((r) => r.id);
+
+  function renderHeader() {
+    const s = state.study;
+    if (!s) return;
+    title.textContent = `Study ${s.id}: ${s.name}`;
+    statusSlot.replaceChildren(statusBadge(s.status, "study-status"));
+    const done = s.progress?.done ?? 0;
+    const total = s.progress?.total ?? s.tests_total ?? 0;
+    progressText.textContent = `tests ${done}/${total}`;
+    generationText.textContent = `generation ${s.generation ?? "—"} · ${s.spec?.optimizer?.name ?? ""} · ${s.mode}`;
+    stopReason.textContent = s.stop_reason ? `stop reason: ${s.stop_reason}` : "";
+    if (operate) {
+      buttons.pauseDeferred.disabled = !ALLOWED.pause.includes(s.status);
+      buttons.pauseImmediate.disabled = !ALLOWED.pause.includes(s.status);
+      buttons.resume.disabled = !ALLOWED.resume.includes(s.status);
+      buttons.stop.disabled = !ALLOWED.stop.includes(s.status);
+    }
+    matrixCard.hidden = s.spec?.optimizer?.name !== "grid";
+  }
+
+  // Best so far: the server's `best` if it has one, else the best scored candidate (feasible first).
+  function bestDesign() {
+    const b = state.study?.best;
+    if (b && typeof b === "object" && b.params) return b;
+    const scored = state.candidates.filter((c) => c.objective !== null && c.objective !== undefined);
+    scored.sort((a, b2) => (b2.feasible === true) - (a.feasible === true) || a.objective - b2.objective);
+    return scored[0] || (typeof b === "number" ? { objective: b } : null);
+  }
+
+  function renderBest() {
+    const b = bestDesign();
+    bestObjectiveText.textContent = b ? fmt(bestObjective(b)) : "—";
+    bestParams.textContent = b?.params ? Object.entries(b.params).map(([k, v]) => `${k} = ${fmt(v)}`).join(", ") : "—";
+    bestFeasible.textContent = b && "feasible" in b ? (b.feasible ? "feasible (drift within limit)" : "infeasible (drift limit exceeded)") : "";
+  }
+
+  function renderObjective() {
+    const scored = state.candidates.filter((c) => c.objective !== null && c.objective !== undefined);
+    const byGen = new Map();
+    for (const c of scored) {
+      if (!byGen.has(c.generation)) byGen.set(c.generation, []);
+      byGen.get(c.generation).push(c);
+    }
+    const gens = [...byGen.keys()].sort((a, b) => a - b);
+    // Best so far per generation: the history's value when present, else running best of candidates.
+    const historyBest = new Map();
+    for (const [i, h] of (Array.isArray(state.history) ? state.history : []).entries()) {
+      const g = h.generation ?? i;
+      const v = h.best_so_far?.objective ?? h.best_objective ?? h.best_so_far ?? h.best?.objective ?? h.best;
+      if (typeof v === "number") historyBest.set(g, v);
+    }
+    let running = null;
+    let runningFeasible = false;
+    const bestY = gens.map((g) => {
+      for (const c of byGen.get(g)) {
+        const f = c.feasible !== false;
+        if (running === null || (f && !runningFeasible) || (f === runningFeasible && c.objective < running)) {
+          running = c.objective;
+          runningFeasible = f;
+        }
+      }
+      return historyBest.has(g) ? historyBest.get(g) : running;
+    });
+    const feasible = scored.filter((c) => c.feasible !== false);
+    const infeasible = scored.filter((c) => c.feasible === false);
+    const candTrace = (list, name, color, symbol) => ({
+      x: list.map((c) => c.generation), y: list.map((c) => c.objective), mode: "markers", type: "scatter",
+      name, marker: { color, symbol, size: 8 },
+      text: list.map((c) => Object.entries(c.params || {}).map(([k, v]) => `${k}=${fmt(v)}`).join(", ")),
+    });
+    plot(objectivePlot, [
+      candTrace(feasible, "candidate (feasible)", "#1f77b4", "circle"),
+      candTrace(infeasible, "candidate (infeasible)", "#d62728", "x"),
+      { x: gens, y: bestY, mode: "lines+markers", type: "scatter", name: "best so far", line: { color: "#2ca02c", width: 3 } },
+    ], {
+      xaxis: { title: { text: "generation" }, dtick: gens.length < 15 ? 1 : undefined },
+      yaxis: { title: { text: "peak abs. acceleration (m/s²)" } },
+      ...(scored.length ? {} : emptyNote("no scored candidates yet")),
+    });
+  }
+
+  function renderPositions() {
+    const names = varNames();
+    const cands = state.candidates;
+    const bounds = Object.fromEntries((state.study?.spec?.variables || []).map((v) => [v.name, [v.lower, v.upper]]));
+    const best = bestDesign();
+    if (names.length === 1) {
+      const [n] = names;
+      plot(positionsPlot, [
+        { x: cands.map((c) => c.generation), y: cands.map((c) => c.params?.[n]), mode: "markers", type: "scatter", name: "particles",
+          marker: { size: 8, color: cands.map((c) => c.index), colorscale: "Viridis" }, text: cands.map((c) => `particle ${c.index}`) },
+        ...(best?.params ? [{ x: [cands.length ? Math.max(...cands.map((c) => c.generation)) : 0], y: [best.params[n]], mode: "markers", type: "scatter", name: "best", marker: { symbol: "star", size: 16, color: "#ff7f0e" } }] : []),
+      ], { xaxis: { title: { text: "generation" }, dtick: state.study?.generation < 15 ? 1 : undefined }, yaxis: { title: { text: n }, range: bounds[n] } });
+    } else if (names.length >= 2) {
+      const [a, b] = names;
+      plot(positionsPlot, [
+        { x: cands.map((c) => c.params?.[a]), y: cands.map((c) => c.params?.[b]), mode: "markers", type: "scatter", name: "particles",
+          marker: { size: 9, color: cands.map((c) => c.generation), colorscale: "Viridis", showscale: true, colorbar: { title: { text: "gen." } } },
+          text: cands.map((c) => `generation ${c.generation}, particle ${c.index}`) },
+        ...(best?.params ? [{ x: [best.params[a]], y: [best.params[b]], mode: "markers", type: "scatter", name: "best", marker: { symbol: "star", size: 16, color: "#ff7f0e" } }] : []),
+      ], { xaxis: { title: { text: a }, range: bounds[a] }, yaxis: { title: { text: b }, range: bounds[b] } });
+    }
+  }
+
+  function renderMatrix() {
+    if (state.study?.spec?.optimizer?.name !== "grid") return;
+    const names = varNames();
+    const cands = new Map(state.candidates.map((c) => [c.id, c]));
+    const label = (params) => names.map((n) => `${n}=${fmt(params?.[n])}`).join(", ");
+    const records = recordIds();
+    const designs = [...new Set(state.candidates.slice().sort((x, y) => x.index - y.index).map((c) => label(c.params)))];
+    const traces = records.map((rid, ri) => {
+      const y = designs.map((d) => {
+        const t = state.tests.find((tt) => tt.record_index === ri && label(tt.params || cands.get(tt.candidate_id)?.params) === d);
+        return t?.metrics?.peak_abs_acc ?? null;
+      });
+      return { type: "bar", name: rid, x: designs, y };
+    });
+    plot(matrixPlot, traces, { barmode: "group", xaxis: { title: { text: "design" } }, yaxis: { title: { text: "peak abs. acceleration (m/s²)" } } });
+  }
+
+  function renderTests() {
+    const counts = {};
+    for (const t of state.tests) counts[t.status] = (counts[t.status] || 0) + 1;
+    queueSummary.replaceChildren(
+      ...Object.entries(counts).map(([status, n]) => el("span", { class: `chip status-${status}`, "data-testid": `queue-${status}`, text: `${status}: ${n}` })),
+    );
+    if (!state.tests.length) queueSummary.append(el("span", { class: "muted", text: "no tests yet" }));
+    const records = recordIds();
+    const cands = new Map(state.candidates.map((c) => [c.id, c]));
+    const rows = state.tests.slice(-300).reverse().map((t) =>
+      el(
+        "tr",
+        { "data-testid": "test-row", "data-test-id": t.id, "data-status": t.status },
+        el("td", {}, el("a", { href: `#/test/${t.id}`, "data-testid": `test-link-${t.id}`, text: t.id })),
+        el("td", { text: t.generation ?? cands.get(t.candidate_id)?.generation ?? "—" }),
+        el("td", { text: t.candidate_index ?? cands.get(t.candidate_id)?.index ?? t.candidate_id }),
+        el("td", { text: t.record_id ?? records[t.record_index] ?? t.record_index }),
+        el("td", {}, el("span", { class: `badge status-${t.status}`, text: t.status })),
+        el("td", { text: t.attempts }),
+        el("td", { text: t.agent_id ?? "—" }),
+        el("td", { text: fmt(t.metrics?.peak_abs_acc) }),
+        el("td", { text: fmt(t.metrics?.peak_drift) }),
+      ),
+    );
+    testsBody.replaceChildren(...rows);
+  }
+
+  function renderAgents() {
+    agentsBody.replaceChildren(
+      ...state.agents.map((a) =>
+        el("tr", { "data-testid": "agent-row" },
+          el("td", { text: a.name ?? a.id }), el("td", { text: a.rig_kind }),
+          el("td", { text: fmtTime(a.last_heartbeat_at ?? a.last_heartbeat) })),
+      ),
+    );
+    if (!state.agents.length) agentsBody.append(el("tr", {}, el("td", { colspan: 3, class: "muted", text: "no agents registered" })));
+  }
+
+  function addEvent(kind, data, time) {
+    const summary = typeof data === "object" && data !== null
+      ? Object.entries(data.payload ?? data).filter(([k]) => k !== "study_id").map(([k, v]) => `${k}=${brief(v)}`).join(" ")
+      : String(data ?? "");
+    const item = el("li", { "data-kind": kind }, el("time", { text: fmtTime(time || data?.time || new Date().toISOString()) }), " ", el("b", { text: kind }), " ", summary);
+    eventsLog.prepend(item);
+    while (eventsLog.children.length > 200) eventsLog.lastChild.remove();
+    const payload = data?.payload ?? data ?? {};
+    const isSafety = kind.startsWith("safety") || kind.includes("refused") || kind.includes("abort") || ["aborted", "refused"].includes(payload.status) || (Array.isArray(payload.safety_events) && payload.safety_events.length);
+    if (isSafety) {
+      safetyLog.prepend(el("li", { "data-kind": kind }, el("time", { text: fmtTime(time || data?.time) }), " ", el("b", { text: kind }), " ", summary));
+    }
+  }
+
+  // -- data loading ---------------------------------------------------------------------------------
+  const loaders = {
+    study: async () => { state.study = await api.study(id); },
+    candidates: async () => { state.candidates = await api.candidates(id); },
+    tests: async () => { state.tests = await api.studyTests(id); },
+    history: async () => {
+      try {
+        state.history = await api.history(id);
+      } catch {
+        state.history = []; // the plots fall back to the candidates
+      }
+    },
+    agents: async () => { state.agents = await api.agents(); },
+  };
+
+  let pending = new Set();
+  let timer = null;
+  let closed = false;
+
+  async function refresh(parts) {
+    if (closed || !view.isConnected) return;
+    try {
+      await Promise.all(parts.map((p) => loaders[p]()));
+    } catch (err) {
+      showMessage(`Could not refresh the study: ${err.message}`);
+      return;
+    }
+    if (closed || !view.isConnected) return;
+    renderHeader();
+    renderBest();
+    if (parts.includes("candidates") || parts.includes("history")) {
+      renderObjective();
+      renderPositions();
+    }
+    if (parts.includes("tests") || parts.includes("candidates")) {
+      renderTests();
+      renderMatrix();
+    }
+    if (parts.includes("agents")) renderAgents();
+  }
+
+  function schedule(parts) {
+    for (const p of parts) pending.add(p);
+    if (timer) return;
+    timer = setTimeout(() => {
+      timer = null;
+      const batch = [...pending];
+      pending = new Set();
+      refresh(batch);
+    }, REFRESH_DEBOUNCE_MS);
+  }
+
+  await refresh(Object.keys(loaders));
+  if (!view.isConnected) return null; // the user left while the page was loading
+
+  // -- live updates ---------------------------------------------------------------------------------
+  let source = null;
+  let fallback = null;
+  let reconnect = null;
+
+  // Past events from the log (newest 200 shown); the stream then continues after the last one.
+  let lastEventId = 0;
+  try {
+    for (let page = 0; page < 20; page += 1) {
+      const rows = await api.eventLog(id, lastEventId, 1000);
+      for (const e of rows.slice(-200)) addEvent(e.kind, e, e.time);
+      if (rows.length) lastEventId = rows[rows.length - 1].id;
+      if (rows.length < 1000) break;
+    }
+  } catch (err) {
+    showMessage(`Could not load the event log: ${err.message}`);
+  }
+  if (!view.isConnected) return null;
+
+  function onEvent(kind, message) {
+    let data = message.data;
+    try {
+      data = JSON.parse(message.data);
+    } catch {
+      /* plain text */
+    }
+    if (data && data.study_id !== undefined && data.study_id !== null && Number(data.study_id) !== id) return;
+    if (data && typeof data.id === "number") {
+      if (data.id <= lastEventId) return; // already shown
+      lastEventId = data.id;
+    }
+    addEvent(kind, data);
+    schedule(partsFor(kind));
+  }
+
+  function startFallback() {
+    streamState.textContent = "live stream down, polling slowly";
+    if (!fallback) fallback = setInterval(() => refresh(Object.keys(loaders)), FALLBACK_POLL_MS);
+  }
+
+  function connect() {
+    // after_id resumes exactly after the last event seen (EventSource also sends Last-Event-ID).
+    const url = `/api/events?study_id=${id}&after_id=${lastEventId}&token=${encodeURIComponent(getToken())}`;
+    source = new EventSource(url);
+    source.addEventListener("open", () => {
+      streamState.textContent = "live";
+      streamState.dataset.live = "1";
+      if (fallback) {
+        clearInterval(fallback);
+        fallback = null;
+        refresh(Object.keys(loaders)); // catch up on anything missed while down
+      }
+    });
+    source.addEventListener("error", () => {
+      delete streamState.dataset.live;
+      startFallback();
+      if (source.readyState === EventSource.CLOSED && !reconnect && !closed) {
+        reconnect = setTimeout(() => { reconnect = null; connect(); }, FALLBACK_POLL_MS);
+      }
+    });
+    source.addEventListener("message", (m) => onEvent("message", m));
+    for (const kind of EVENT_KINDS) source.addEventListener(kind, (m) => onEvent(kind, m));
+  }
+  connect();
+
+  return () => {
+    closed = true;
+    if (source) source.close();
+    clearInterval(fallback);
+    clearTimeout(timer);
+    clearTimeout(reconnect);
+  };
+}

@@ -1,0 +1,145 @@
+// Test page: time histories (ground acceleration, floor absolute accelerations, base drift with
+// its limit), actuator tracking, damper force and hysteresis when present, tracking criteria,
+// timing statistics, safety events, and CSV / NPZ downloads of the measured channels.
+
+import { api, download } from "../api.js";
+import { brief, el, fmt, kvTable, plot, plotBox, showMessage } from "../ui.js";
+import { statusBadge } from "./studies.js";
+
+// Normalise GET /api/tests/{id}/channels?format=json to {names -> array} and {names -> unit}.
+export function channelArrays(payload) {
+  const units = payload?.units || {};
+  let data = payload?.channels ?? payload?.data ?? payload ?? {};
+  if (Array.isArray(data)) data = Object.fromEntries(data.map((c) => [c.name, c.values ?? c.data]));
+  const arrays = {};
+  for (const [k, v] of Object.entries(data)) if (Array.isArray(v)) arrays[k] = v;
+  if (!arrays.t && payload?.dt) {
+    const n = Math.max(0, ...Object.values(arrays).map((v) => v.length));
+    arrays.t = Array.from({ length: n }, (_, i) => i * payload.dt);
+  }
+  return { arrays, units };
+}
+
+const line = (x, y, name, extra = {}) => ({ x, y, name, type: "scatter", mode: "lines", ...extra });
+
+export async function renderTest(view, idText) {
+  const id = Number(idText);
+  const title = el("h1", { id: "test-title", "data-testid": "test-title", text: `Test ${id}` });
+  const meta = el("div", { id: "test-meta", "data-testid": "test-meta", class: "meta" });
+  const downloads = el(
+    "div",
+    { class: "controls", id: "test-downloads" },
+    el("a", { id: "download-csv", "data-testid": "download-csv", class: "button", href: `/api/tests/${id}/channels?format=csv`, text: "Download CSV" }),
+    el("a", { id: "download-npz", "data-testid": "download-npz", class: "button", href: `/api/tests/${id}/channels?format=npz`, text: "Download NPZ" }),
+  );
+  for (const [linkId, ext] of [["download-csv", "csv"], ["download-npz", "npz"]]) {
+    downloads.querySelector(`#${linkId}`).addEventListener("click", (event) => {
+      event.preventDefault();
+      download(`/api/tests/${id}/channels?format=${ext}`, `test-${id}.${ext}`).catch((err) => showMessage(`Download failed: ${err.message}`));
+    });
+  }
+  const plots = el("div", { class: "grid", id: "test-plots" });
+  const tables = el("div", { class: "grid", id: "test-tables" });
+  view.append(el("section", { class: "page-head" }, title, meta, downloads), plots, tables);
+
+  let test;
+  try {
+    test = await api.test(id);
+  } catch (err) {
+    showMessage(`Could not load test ${id}: ${err.message}`);
+    return;
+  }
+  const result = test.result ?? test;
+  let study = null;
+  if (test.study_id !== undefined) {
+    try {
+      study = await api.study(test.study_id);
+    } catch {
+      /* the drift limit is then unknown */
+    }
+  }
+  title.textContent = `Test ${id}`;
+  meta.replaceChildren(
+    statusBadge(test.status, "test-status"),
+    " ",
+    test.study_id !== undefined ? el("a", { href: `#/study/${test.study_id}`, "data-testid": "test-study-link", text: `study ${test.study_id}` }) : "",
+    ` · record ${test.record_id ?? test.record_index ?? "—"} · scale ${fmt(test.scale)} · `,
+    Object.entries(test.params || {}).map(([k, v]) => `${k} = ${fmt(v)}`).join(", "),
+    result.reason ? ` · reason: ${result.reason}` : "",
+  );
+
+  tables.append(
+    el("section", { class: "card" }, el("h2", { text: "Metrics" }), kvTable(result.metrics, "metrics-table")),
+    el("section", { class: "card" }, el("h2", { text: "Tracking criteria" }), kvTable(result.tracking, "tracking-table")),
+    el("section", { class: "card" }, el("h2", { text: "Timing statistics" }), kvTable(result.timing, "timing-table")),
+    el(
+      "section",
+      { class: "card" },
+      el("h2", { text: "Safety events" }),
+      el("ul", { class: "log safety", id: "test-safety", "data-testid": "test-safety" },
+        (result.safety_events || []).map((e) => el("li", { text: typeof e === "object" ? Object.entries(e).map(([k, v]) => `${k}=${brief(v)}`).join(" ") : String(e) }))),
+      result.safety_events?.length ? null : el("p", { class: "muted", text: "none" }),
+    ),
+  );
+
+  if (test.status !== "done" && !result.metrics) {
+    plots.append(el("p", { class: "muted", id: "no-channels", text: "No measured channels yet." }));
+    return;
+  }
+  let payload;
+  try {
+    payload = await api.channels(id, 4000);
+  } catch (err) {
+    showMessage(`Could not load channels: ${err.message}`);
+    return;
+  }
+  if (!view.isConnected) return;
+  const { arrays: ch, units } = channelArrays(payload);
+  const t = ch.t || [];
+  const unit = (name, fallback) => units[name] || fallback;
+  const card = (plotId, heading) => {
+    const box = plotBox(plotId, heading);
+    plots.append(el("section", { class: "card wide" }, el("h2", { text: heading }), box));
+    return box;
+  };
+  const timeAxis = { title: { text: "time (s)" } };
+
+  if (ch.ground_acc) {
+    plot(card("plot-ground", "Ground acceleration"), [line(t, ch.ground_acc, "ground_acc")],
+      { xaxis: timeAxis, yaxis: { title: { text: `acceleration (${unit("ground_acc", "m/s²")})` } } });
+  }
+  const accNames = Object.keys(ch).filter((k) => k.startsWith("acc_")).filter((k) => k !== "acc_base" || !ch.acc_floor1);
+  const floorNames = accNames.filter((k) => k !== "acc_base");
+  const shownAcc = floorNames.length ? floorNames : accNames;
+  if (shownAcc.length) {
+    plot(card("plot-floors", "Floor absolute accelerations"), shownAcc.map((k) => line(t, ch[k], k)),
+      { xaxis: timeAxis, yaxis: { title: { text: "absolute acceleration (m/s²)" } } });
+  }
+  if (ch.disp_base) {
+    const limit = study?.spec?.constraint?.limit_m ?? test.drift_limit_m ?? null;
+    const traces = [line(t, ch.disp_base, "disp_base (isolation drift)")];
+    if (limit !== null && t.length) {
+      const ends = [t[0], t[t.length - 1]];
+      traces.push(line(ends, [limit, limit], `drift limit ±${fmt(limit)} m`, { line: { dash: "dash", color: "#d62728" } }));
+      traces.push(line(ends, [-limit, -limit], "−limit", { line: { dash: "dash", color: "#d62728" }, showlegend: false }));
+    }
+    plot(card("plot-drift", "Base drift"), traces, { xaxis: timeAxis, yaxis: { title: { text: "drift (m)" } } });
+  }
+  if (ch.target_disp && ch.measured_disp) {
+    plot(card("plot-tracking", "Actuator tracking: desired vs measured"), [
+      line(t, ch.target_disp, "target_disp (desired)"),
+      line(t, ch.measured_disp, "measured_disp", { line: { dash: "dot" } }),
+    ], { xaxis: timeAxis, yaxis: { title: { text: "displacement (m)" } } });
+  }
+  if (ch.damper_force) {
+    const traces = [];
+    if (ch.damper_force_desired) traces.push(line(t, ch.damper_force_desired, "damper_force_desired"));
+    traces.push(line(t, ch.damper_force, "damper_force (measured)", { line: { dash: ch.damper_force_desired ? "dot" : "solid" } }));
+    plot(card("plot-damper-force", "Damper force: desired vs measured"), traces, { xaxis: timeAxis, yaxis: { title: { text: "force (N)" } } });
+    if (ch.disp_base) {
+      plot(card("plot-hysteresis", "Damper hysteresis"), [line(ch.disp_base, ch.damper_force, "damper_force vs disp_base")],
+        { xaxis: { title: { text: "isolation drift disp_base (m)" } }, yaxis: { title: { text: "damper force (N)" } } });
+    }
+  }
+  if (!plots.children.length) plots.append(el("p", { class: "muted", text: "The channels hold nothing to plot." }));
+}

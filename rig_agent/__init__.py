@@ -1,0 +1,12 @@
+"""The RTHO rig agent: pulls real-time hybrid simulation tests from the server and runs them.
+
+Modules: `state` (explicit state machine), `outbox` (durable results on disk), `config` (CLI and
+rig config file), `hardware` (UDP adapter for real-time targets), `sim_target` (a simulated
+target behind that protocol), `agent` (the pull–run–report daemon) and `cli` (`rtho agent`).
+"""
+
+from __future__ import annotations
+
+from rig_agent.state import TRANSITIONS, AgentState, AgentStateMachine, IllegalTransition
+
+__all__ = ["TRANSITIONS", "AgentState", "AgentStateMachine", "IllegalTransition"]

@@ -37,7 +37,9 @@ def _parse_sets(case: str, pairs: tuple[str, ...]) -> dict[str, float]:
         try:
             value = float(text)
         except ValueError:
-            raise click.BadParameter(f"{name}: {text!r} is not a number", param_hint="--set")
+            raise click.BadParameter(
+                f"{name}: {text!r} is not a number", param_hint="--set"
+            ) from None
         var = info.variables[name]
         if not math.isfinite(value):
             raise click.BadParameter(f"{name} must be finite", param_hint="--set")

@@ -1,0 +1,112 @@
+"""Model-based feedforward actuator / table compensation (Phillips & Spencer 2013 style).
+
+For an identified model G(s) = b0 / (s³ + a2 s² + a1 s + a0) (or lower order) from command to
+measured displacement, the feedforward command is the model inverse applied to the target:
+
+    u_ff = (x⃛ + a2 ẍ + a1 ẋ + a0 x) / b0                     (physics reference §5.3, rths §4)
+
+with x, ẋ, ẍ the target and its derivatives from the numerical integrator and the jerk x⃛ by
+backward difference of ẍ. Options (ours): a small lead δ (s) by polynomial extrapolation of the
+target, x(t+δ) ≈ x + δẋ + δ²ẍ/2, for any residual interface delay; and proportional feedback
+k_p·(x_target - x_measured) on the tracking error. For a specimen that loads the actuator hard
+(the MR damper), the identification also estimates the loop's static force compliance κ (m/N,
+the displacement the servo loses per newton of measured specimen force) and the command adds
+κ·f_desired (ours; a force feedforward in the spirit of the CSI term of Phillips & Spencer's
+model). The desired force is used, not the measured one: against the damper's stiff pre-yield
+branch (κ·αA ≈ 1.8) feeding the measured force forward closes an unstable loop. It is off by
+default (option `force_feedforward`): in our case-2 runs it removes the residual delay (J1 6.5 →
+≈ 0 ms) but barely changes J2. A compensator is built only from a stored
+identification dict (`identify` output), never from a simulator's true parameters. With
+compensation off the command equals the target.
+
+The loops call the compiled `compensate(coef, x, v, a, j, err)` with `coef` from
+`Compensator.coefficients()`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numba
+import numpy as np
+
+N_COEF = 9
+
+
+@dataclass(frozen=True)
+class Compensator:
+    """Feedforward inverse of b0/den(s) with optional lead and proportional feedback."""
+
+    enabled: bool
+    b0: float = 1.0
+    den: tuple[float, ...] = (1.0,)  # monic, highest power first, order <= 3
+    lead_s: float = 0.0
+    kp: float = 0.0
+    force_gain: float = 0.0  # m/N, identified static force compliance of the loop (case 2)
+
+    @classmethod
+    def off(cls) -> Compensator:
+        """Uncompensated: command = target."""
+        return cls(enabled=False)
+
+    @classmethod
+    def from_identification(
+        cls,
+        identification: dict[str, Any],
+        lead_s: float = 0.0,
+        kp: float = 0.0,
+        force_feedforward: bool = False,
+    ) -> Compensator:
+        """Build from an `identify` dict: model.num = [b0], model.den = [1, a2, a1, a0]."""
+        try:
+            num = [float(v) for v in identification["model"]["num"]]
+            den = [float(v) for v in identification["model"]["den"]]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(
+                f"identification: needs model.num and model.den lists ({exc})"
+            ) from exc
+        if len(num) != 1 or not (np.isfinite(num[0]) and num[0] != 0.0):
+            raise ValueError(f"identification.model.num must be one finite non-zero b0, got {num}")
+        if not 1 <= len(den) <= 4 or not np.all(np.isfinite(den)) or den[0] == 0.0:
+            raise ValueError(f"identification.model.den must be 1-4 finite values, got {den}")
+        if not (np.isfinite(lead_s) and lead_s >= 0.0):
+            raise ValueError(f"lead_s must be a finite number >= 0, got {lead_s}")
+        if not (np.isfinite(kp) and kp >= 0.0):
+            raise ValueError(f"kp must be a finite number >= 0, got {kp}")
+        lead = den[0]
+        kf = float(identification["model"].get("force_compliance_m_per_n", 0.0))
+        kf = kf if force_feedforward else 0.0
+        if not np.isfinite(kf):
+            raise ValueError("identification.model.force_compliance_m_per_n must be finite")
+        return cls(True, num[0] / lead, tuple(d / lead for d in den), float(lead_s), float(kp), kf)
+
+    def coefficients(self) -> np.ndarray:
+        """[on, 1/b0, c3, c2, c1, c0, lead_s, kp, force_gain] for `compensate` (den order 3)."""
+        pad = (0.0,) * (4 - len(self.den)) + tuple(self.den)
+        return np.array(
+            [
+                1.0 if self.enabled else 0.0,
+                1.0 / self.b0,
+                *pad,
+                self.lead_s,
+                self.kp,
+                self.force_gain,
+            ],
+            dtype=np.float64,
+        )
+
+
+@numba.njit(cache=True)
+def compensate(
+    coef: np.ndarray, x: float, v: float, a: float, j: float, err: float, force: float
+) -> float:
+    """Command for target (x, ẋ, ẍ, x⃛); err = target - measured; force = desired load (N)."""
+    if coef[0] == 0.0:
+        return x
+    d = coef[6]
+    xl = x + d * v + 0.5 * d * d * a
+    vl = v + d * a + 0.5 * d * d * j
+    al = a + d * j
+    u = (coef[2] * j + coef[3] * al + coef[4] * vl + coef[5] * xl) * coef[1]
+    return u + coef[7] * err + coef[8] * force

@@ -1,0 +1,425 @@
+"""Simulated RTHS plants: the case-1 shake table with its specimen, the case-2 actuator + MR damper.
+
+Both plants follow the Rig protocol's timing: `exchange(command)` holds `command` over one loop
+step, advances the plant from t_{k-1} to t_k and returns the sensors sampled at t_k. The compiled
+kernels (`table_exchange`, `actuator_exchange`, `ideal_mr_exchange`) are what both the per-step
+Rig path and the loop's fused fast path call, so the two paths compute the same numbers.
+
+Case 1, "sim-shake-table" (physics reference §5.4, all table numbers [I], ours)
+    An electrodynamic table in voltage mode with an analogue inner displacement servo, as a lab
+    controller has: v = K_p (u - x_t), u the displacement command in metres. Moving mass M_a
+    (armature + table + fixtures), suspension k_a, c_a, force Bl·i, coil L di/dt + R i + Bl ẋ_t =
+    K_amp v. The physical 2-DOF specimen rides on the table and loads it with its base shear
+    (control-structure interaction): M_s ÿ + C_s ẏ + K_s y = -M_s 1 ẍ_t with y relative to the
+    table, and M_a ẍ_t = Bl i - c_a ẋ_t - k_a x_t + 1ᵀ(C_s ẏ + K_s y). The specimen has 5 %
+    classical damping in both modes ("simple" artificial damping of physics reference §6:
+    C_s = M_s Φ diag(2·0.05·ω_j) Φᵀ M_s, from `rtho.structures.two_story_specimen`). The plant is
+    linear and is integrated exactly (zero-order hold, matrix exponential) at the loop rate.
+    Sensors: table LVDT (16-bit over the stroke, noise 5 µm rms, ours), four accelerometers
+    ±5 g (seed study: PCB 393B04) through a 16-bit converter with 2 mm/s² rms noise (ours), laser
+    displacement of the two floors (ours, used only for the drift channels), and the drive force
+    Bl·i from the amplifier's current monitor (for the force interlock).
+
+Case 2, "sim-actuator-mr" (physics reference §5.1, RTHS benchmark of Silva et al. 2020)
+    q̈ + β1 q̇ + β2 q = a1β0 (x_c - x);  ḟ_a = q - a3 f_a - a2 ẋ;  m_e ẍ = f_a - f_MR,
+    with the large-scale MR damper of `rtho.mr_damper` as the specimen. Benchmark nominal values
+    [V]; m_e = 200 kg is OURS (a 250-kN actuator piston and rod, ≈ 120 kg, plus the connection
+    plate and clevis, ≈ 80 kg). Integration (ours): classical RK4 on [q, q̇, f_a, x, ẋ, z] with
+    substeps h ≤ 1/8192 s (8 per step at 1024 Hz), the driver current advanced exactly with its
+    first-order lag at the start of each substep; the fastest linearised modes (servo-valve,
+    oil column on m_e, damper pre-yield stiffness αA on m_e, z saturation) keep |hλ| < 0.7, well
+    inside RK4's stability region. Sensors: LVDT and load cell with the benchmark's noise
+    (1.6e-5 m and 2.2 N rms) and 18-bit quantisation; command saturation at the stroke (the
+    benchmark's ±3.8 V mapped onto the stroke, ours).
+
+Model uncertainty: `perturb=True` draws the benchmark's 1σ values for case 2 (a3 ± 1.3,
+β1 ± 3.3, β2 ± 3.3e3) and 2 % (ours) on each case-1 table parameter and story stiffness, from the
+test seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+import scipy.linalg
+
+from rtho.mr_damper import default_params, mr_step
+from rtho.structures import TWO_STORY_FLOOR_MASSES_KG, modal_damping_matrix, two_story_specimen
+
+G = 9.80665  # standard gravity, m/s²
+
+# ---------------------------------------------------------------- case 1 table, [I] all ours
+TABLE_NOMINAL: dict[str, float] = {
+    "M_a": 10.0,  # kg, armature + table + fixtures (ours, physics ref §5.4 [I])
+    "k_a": 10.0 * (2.0 * math.pi * 2.0) ** 2,  # N/m, suspension corner 2 Hz (§5.4: 1-3 Hz)
+    "c_a": 2.0 * 0.2 * math.sqrt(10.0 * 10.0 * (2.0 * math.pi * 2.0) ** 2),  # N·s/m, ζ = 0.2
+    "Bl": 50.0,  # N/A, force constant (ours)
+    "R": 2.0,  # Ω, coil resistance (ours)
+    "L": 2.0 / (2.0 * math.pi * 200.0),  # H, electrical corner R/L = 2π·200 Hz (§5.4)
+    "K_amp": 10.0,  # V/V amplifier gain: velocity gain ≈ K_amp/Bl = 0.2 (m/s)/V (§5.4: 0.1-0.3)
+    "K_p": 1000.0,  # V/m inner displacement servo gain (ours): ≈ 5 ms uncompensated delay
+}
+TABLE_SENSOR_NOISE = {"disp": 5e-6, "acc": 2e-3, "laser": 1e-5, "force": 0.05}  # rms, ours
+TABLE_MEAS_NAMES = (
+    "table_disp",
+    "table_acc",
+    "floor1_acc",
+    "floor2_acc",
+    "drive_force",
+    "floor1_disp",
+    "floor2_disp",
+)
+ACC_RANGE = 5.0 * G  # seed study: PCB 393B04 ±5 g
+ADC16 = 2.0**16  # seed study: 16-bit DAQ
+
+# ---------------------------------------------------------------- case 2 actuator
+ACTUATOR_NOMINAL: dict[str, float] = {
+    "a1b0": 2.13e13,  # benchmark (physics ref §5.1 [V])
+    "a2": 4.23e6,
+    "a3": 3.3,
+    "beta1": 425.0,
+    "beta2": 1.0e5,
+    "m_e": 200.0,  # kg, OURS: 250-kN actuator piston + connection plate
+}
+ACTUATOR_SIGMA = {"a3": 1.3, "beta1": 3.3, "beta2": 3.3e3}  # benchmark 1σ (physics ref §5.1)
+ACT_NOISE = {"disp": 1.6e-5, "force": 2.2}  # benchmark rms (physics ref §5.1)
+ADC18 = 2.0**18  # benchmark: 18-bit quantisation
+ACT_MEAS_NAMES = ("disp", "force", "current")
+ACT_FORCE_RANGE_N = 250e3  # 250-kN load cell range (seed: 250-kN MTS actuator)
+MAX_SUBSTEP_S = 1.0 / 8192.0  # ours, see the module docstring
+
+
+@numba.njit(cache=True, error_model="numpy")
+def quantize(value: float, step: float, full_range: float) -> float:
+    """Clip to ±full_range and round to the converter step (step <= 0: no rounding)."""
+    if value > full_range:
+        value = full_range
+    elif value < -full_range:
+        value = -full_range
+    if step <= 0.0:
+        return value
+    return step * math.floor(value / step + 0.5)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def table_exchange(
+    x: np.ndarray,
+    u: float,
+    Ad: np.ndarray,
+    Bd: np.ndarray,
+    Cm: np.ndarray,
+    Dm: np.ndarray,
+    noise: np.ndarray,
+    k: int,
+    qstep: np.ndarray,
+    qrange: np.ndarray,
+    meas: np.ndarray,
+    tmp: np.ndarray,
+) -> None:
+    """Hold u over one step (exact ZOH), then sample the sensors (noise row k, quantised).
+
+    `tmp` is scratch of the state's size (no allocation in the hot path).
+    """
+    n = x.shape[0]
+    for i in range(n):
+        acc = Bd[i, 0] * u
+        for j in range(n):
+            acc += Ad[i, j] * x[j]
+        tmp[i] = acc
+    for i in range(n):
+        x[i] = tmp[i]
+    for r in range(meas.shape[0]):
+        y = Dm[r, 0] * u
+        for j in range(n):
+            y += Cm[r, j] * x[j]
+        meas[r] = quantize(y + noise[k, r], qstep[r], qrange[r])
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _act_deriv(s: np.ndarray, xc: float, p: np.ndarray, bw: np.ndarray, ds: np.ndarray) -> None:
+    """Derivative of [q, q̇, f_a, x, ẋ, z] (z in mm); bw = [α, c0, c1, β, A] at this current."""
+    a1b0, a2, a3, b1, b2, me = p[0], p[1], p[2], p[3], p[4], p[5]
+    alpha, c0, c1, beta, a_bw = bw[0], bw[1], bw[2], bw[3], bw[4]
+    v = s[4] * 1000.0
+    z = s[5]
+    ydot = (alpha * z + c0 * v) / (c0 + c1)
+    f_mr = c1 * ydot * 1000.0  # N (mr_damper model, kN·mm·s inside)
+    r = v - ydot
+    ds[0] = s[1]
+    ds[1] = a1b0 * (xc - s[3]) - b1 * s[1] - b2 * s[0]
+    ds[2] = s[0] - a3 * s[2] - a2 * s[4]
+    ds[3] = s[4]
+    ds[4] = (s[2] - f_mr) / me
+    ds[5] = -beta * abs(r) * z * abs(z) - beta * r * z * z + a_bw * r
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _bw_params(mrp: np.ndarray, cur: float, bw: np.ndarray) -> None:
+    for j in range(4):
+        pa = mrp[3 * j]
+        pb = mrp[3 * j + 1]
+        bw[j] = pb + (pa - pb) * math.exp(-mrp[3 * j + 2] * cur)
+    bw[4] = mrp[12]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def actuator_exchange(
+    s: np.ndarray,
+    u: np.ndarray,
+    p: np.ndarray,
+    mrp: np.ndarray,
+    nsub: int,
+    h: float,
+    noise: np.ndarray,
+    k: int,
+    qstep: np.ndarray,
+    qrange: np.ndarray,
+    meas: np.ndarray,
+    work: np.ndarray,
+) -> None:
+    """Hold u = [x_c (m), i_cmd (A)] over one step with nsub RK4 substeps, then sample sensors.
+
+    s = [q, q̇, f_a, x, ẋ, z, i]. The command is saturated at ±qrange[0] (actuator stroke).
+    `work` is (6, 6) scratch (no allocation in the hot path).
+    """
+    xc = u[0]
+    if xc > qrange[0]:
+        xc = qrange[0]
+    elif xc < -qrange[0]:
+        xc = -qrange[0]
+    ic = u[1]
+    tau = mrp[13]
+    k1 = work[0]
+    k2 = work[1]
+    k3 = work[2]
+    k4 = work[3]
+    tmp = work[4]
+    bw = work[5]
+    decay = math.exp(-h / tau)
+    for _ in range(nsub):
+        s[6] = ic + (s[6] - ic) * decay
+        _bw_params(mrp, s[6], bw)
+        _act_deriv(s, xc, p, bw, k1)
+        for j in range(6):
+            tmp[j] = s[j] + 0.5 * h * k1[j]
+        _act_deriv(tmp, xc, p, bw, k2)
+        for j in range(6):
+            tmp[j] = s[j] + 0.5 * h * k2[j]
+        _act_deriv(tmp, xc, p, bw, k3)
+        for j in range(6):
+            tmp[j] = s[j] + h * k3[j]
+        _act_deriv(tmp, xc, p, bw, k4)
+        for j in range(6):
+            s[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    _bw_params(mrp, s[6], bw)
+    f = bw[2] * (bw[0] * s[5] + bw[1] * s[4] * 1000.0) / (bw[1] + bw[2]) * 1000.0
+    meas[0] = quantize(s[3] + noise[k, 0], qstep[0], qrange[0])
+    meas[1] = quantize(f + noise[k, 1], qstep[1], qrange[1])
+    meas[2] = s[6]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def ideal_mr_exchange(
+    s: np.ndarray, u: np.ndarray, mrp: np.ndarray, nsub: int, h: float, meas: np.ndarray
+) -> None:
+    """Ideal transfer system (numerical model): the damper moves linearly to u[0] over the step.
+
+    s = [x, z, i]; the damper's z and current advance with `mr_step` substeps; no noise.
+    """
+    v = (u[0] - s[0]) / (nsub * h)
+    st2 = np.empty(2)
+    st2[0] = s[1]
+    st2[1] = s[2]
+    f = 0.0
+    for _ in range(nsub):
+        f = mr_step(st2, v, u[1], h, mrp)
+    s[0] = u[0]
+    s[1] = st2[0]
+    s[2] = st2[1]
+    meas[0] = s[0]
+    meas[1] = f
+    meas[2] = s[2]
+
+
+def substeps_for(rate_hz: int) -> int:
+    """Substeps per loop step so that h <= 1/8192 s (ours)."""
+    return max(1, math.ceil(1.0 / (rate_hz * MAX_SUBSTEP_S) - 1e-12))
+
+
+# ---------------------------------------------------------------- plant builders
+def table_matrices(
+    params: dict[str, float], story_k: tuple[float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous (A, B, C, D) of table + specimen; state [x_t, ẋ_t, i, y1, y2, ẏ1, ẏ2].
+
+    Input: displacement command u (m). Outputs in `TABLE_MEAS_NAMES` order.
+    """
+    M_s, C_s, K_s = two_story_specimen()
+    if story_k is not None:
+        k1, k2 = story_k
+        K_s = np.array([[k1 + k2, -k2], [-k2, k2]])
+        C_s = modal_damping_matrix(M_s, K_s, 0.05)
+    ma, ka, ca = params["M_a"], params["k_a"], params["c_a"]
+    bl, r, ell, kamp, kp = params["Bl"], params["R"], params["L"], params["K_amp"], params["K_p"]
+    minv = np.linalg.inv(M_s)
+    one = np.ones(2)
+    # rows of ẍ_t in terms of the state
+    xdd = np.zeros(7)
+    xdd[0] = -ka / ma
+    xdd[1] = -ca / ma
+    xdd[2] = bl / ma
+    xdd[3:5] = (one @ K_s) / ma
+    xdd[5:7] = (one @ C_s) / ma
+    A = np.zeros((7, 7))
+    A[0, 1] = 1.0
+    A[1] = xdd
+    A[2, 0] = -kamp * kp / ell
+    A[2, 1] = -bl / ell
+    A[2, 2] = -r / ell
+    A[3, 5] = 1.0
+    A[4, 6] = 1.0
+    rel = np.zeros((2, 7))  # ÿ + 1 ẍ_t = -M_s⁻¹ (C_s ẏ + K_s y)
+    rel[:, 3:5] = -minv @ K_s
+    rel[:, 5:7] = -minv @ C_s
+    A[5:7] = rel - np.outer(one, xdd)
+    B = np.zeros((7, 1))
+    B[2, 0] = kamp * kp / ell
+    C = np.zeros((7, 7))
+    C[0, 0] = 1.0
+    C[1] = xdd
+    C[2:4] = rel
+    C[4, 2] = bl
+    C[5, 0] = C[6, 0] = 1.0
+    C[5, 3] = 1.0
+    C[6, 4] = 1.0
+    D = np.zeros((7, 1))
+    return A, B, C, D
+
+
+def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation (matrix exponential)."""
+    n, m = B.shape
+    em = np.zeros((n + m, n + m))
+    em[:n, :n] = A * dt
+    em[:n, n:] = B * dt
+    ms = scipy.linalg.expm(em)
+    return ms[:n, :n].copy(), ms[:n, n:].copy()
+
+
+@dataclass
+class TablePlant:
+    """Discretised case-1 plant with its sensor model, ready for `table_exchange`."""
+
+    Ad: np.ndarray
+    Bd: np.ndarray
+    Cm: np.ndarray
+    Dm: np.ndarray
+    noise: np.ndarray
+    qstep: np.ndarray
+    qrange: np.ndarray
+    x: np.ndarray
+    params: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def build(
+        cls,
+        rate_hz: int,
+        n_steps: int,
+        seed: int,
+        stroke_m: float,
+        noise: bool = True,
+        perturb: bool = False,
+    ) -> TablePlant:
+        """Plant at rate_hz with noise rows for n_steps (+ margin for the ramp-down)."""
+        rng = np.random.default_rng([int(seed), 1])
+        p = dict(TABLE_NOMINAL)
+        story = (2810.0, 4080.0)  # seed study
+        if perturb:
+            for name in p:
+                p[name] *= 1.0 + 0.02 * rng.standard_normal()  # 2 % 1σ (ours)
+            story = tuple(k * (1.0 + 0.02 * rng.standard_normal()) for k in story)  # type: ignore[assignment]
+        A, B, C, D = table_matrices(p, story)
+        Ad, Bd = zoh(A, B, 1.0 / rate_hz)
+        rows = n_steps + ramp_margin(rate_hz)
+        nstd = np.array(
+            [TABLE_SENSOR_NOISE["disp"]]
+            + [TABLE_SENSOR_NOISE["acc"]] * 3
+            + [TABLE_SENSOR_NOISE["force"]]
+            + [TABLE_SENSOR_NOISE["laser"]] * 2
+        )
+        nz = rng.standard_normal((rows, 7)) * nstd if noise else np.zeros((rows, 7))
+        full = np.array([stroke_m, ACC_RANGE, ACC_RANGE, ACC_RANGE, 1e4, 1.0, 1.0])
+        step = 2.0 * full / ADC16
+        if not noise:
+            step = np.zeros(7)
+        p["story_k1"], p["story_k2"] = float(story[0]), float(story[1])
+        return cls(Ad, Bd, C.copy(), D.copy(), nz, step, full, np.zeros(7), p)
+
+
+def ramp_margin(rate_hz: int) -> int:
+    """Extra noise rows reserved for a safe-stop ramp (4 s, ours)."""
+    return 4 * int(rate_hz)
+
+
+@dataclass
+class ActuatorPlant:
+    """Case-2 actuator + MR damper with its sensor model, ready for `actuator_exchange`."""
+
+    p: np.ndarray
+    mrp: np.ndarray
+    nsub: int
+    h: float
+    noise: np.ndarray
+    qstep: np.ndarray
+    qrange: np.ndarray
+    s: np.ndarray
+    params: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def build(
+        cls,
+        rate_hz: int,
+        n_steps: int,
+        seed: int,
+        stroke_m: float,
+        noise: bool = True,
+        perturb: bool = False,
+        tau_s: float | None = None,
+    ) -> ActuatorPlant:
+        """Plant at rate_hz with noise rows for n_steps (+ ramp margin)."""
+        rng = np.random.default_rng([int(seed), 2])
+        p = dict(ACTUATOR_NOMINAL)
+        if perturb:
+            for name, sig in ACTUATOR_SIGMA.items():
+                p[name] = p[name] + sig * rng.standard_normal()
+            p["a3"] = max(p["a3"], 0.1)
+        vec = np.array([p[n] for n in ("a1b0", "a2", "a3", "beta1", "beta2", "m_e")])
+        mrp = default_params() if tau_s is None else default_params(tau_s)
+        nsub = substeps_for(rate_hz)
+        rows = n_steps + ramp_margin(rate_hz)
+        nstd = np.array([ACT_NOISE["disp"], ACT_NOISE["force"]])
+        nz = rng.standard_normal((rows, 2)) * nstd if noise else np.zeros((rows, 2))
+        full = np.array([stroke_m, ACT_FORCE_RANGE_N])
+        step = 2.0 * full / ADC18 if noise else np.zeros(2)
+        return cls(vec, mrp, nsub, 1.0 / (rate_hz * nsub), nz, step, full, np.zeros(7), p)
+
+
+__all__ = [
+    "ACTUATOR_NOMINAL",
+    "ACT_MEAS_NAMES",
+    "TABLE_MEAS_NAMES",
+    "TABLE_NOMINAL",
+    "TWO_STORY_FLOOR_MASSES_KG",
+    "ActuatorPlant",
+    "TablePlant",
+    "actuator_exchange",
+    "ideal_mr_exchange",
+    "quantize",
+    "substeps_for",
+    "table_exchange",
+    "table_matrices",
+    "zoh",
+]

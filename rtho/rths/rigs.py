@@ -1,0 +1,407 @@
+"""Rig factory: simulated shake table (case 1), simulated actuator + MR damper (case 2), numerical.
+
+`make_rig(kind, limits=None, **config)` returns an object implementing the Rig protocol
+(`rtho.rths.rig`). The simulated rigs also expose their compiled plant kernels and state
+(`plant`, `ring`, `ring_index`, `step_index`) so `rtho.rths.loop` can run a whole test inside one
+compiled function; `exchange` calls the very same kernels one step at a time.
+
+Default limits:
+- sim-shake-table: stroke ±0.158 m and 445 N (seed study, APS 400 as printed; physics reference
+  §5.4 doubts the stroke and remembers ±79 mm, so pass `limits` for a stricter table), velocity
+  0.8 m/s (ours: a conservative figure for a small long-stroke electrodynamic table).
+- sim-actuator-mr: 250 kN (seed study: 250-kN MTS actuator), stroke ±0.25 m and velocity 1.0 m/s
+  (ours, typical of a large servo-hydraulic actuator with servo-valve flow limits).
+- numerical: nothing physical moves; very loose limits (ours) so only the divergence detector acts.
+
+Config: `sensor_noise` (default True), `perturb_plant` (default False) - both can be overridden per
+test through `RigSetup.options` - and `transport_delay_s` (default 0, ours): an extra pure delay of
+the command link, to emulate a slow controller or network in stability studies.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numba
+import numpy as np
+
+from rtho.lti import discretize
+from rtho.mr_damper import default_params
+from rtho.rths.plants import (
+    ACT_MEAS_NAMES,
+    TABLE_MEAS_NAMES,
+    ActuatorPlant,
+    TablePlant,
+    actuator_exchange,
+    ideal_mr_exchange,
+    substeps_for,
+    table_exchange,
+)
+from rtho.rths.rig import ActuatorLimits, RigSetup
+from rtho.structures import five_story, two_story
+
+DEFAULT_LIMITS: dict[str, ActuatorLimits] = {
+    "sim-shake-table": ActuatorLimits(stroke_m=0.158, velocity_m_s=0.8, force_n=445.0),
+    "sim-actuator-mr": ActuatorLimits(stroke_m=0.25, velocity_m_s=1.0, force_n=250e3),
+    "numerical": ActuatorLimits(stroke_m=100.0, velocity_m_s=1e3, force_n=1e12),
+}
+
+RIG_KINDS: dict[str, str] = {
+    "sim-shake-table": "case 1: simulated electrodynamic shake table + physical 2-DOF specimen",
+    "sim-actuator-mr": "case 2: simulated 250-kN servo-hydraulic actuator + 200-kN MR damper",
+    "numerical": "both cases: the whole structure numerical (ideal transfer system)",
+}
+
+SAFE_STOP_SPEED = 0.25  # ours: ramp-down speed as a fraction of the velocity limit
+SAFE_STOP_HOLD_S = 0.25  # ours: hold at rest after the ramp
+
+
+@numba.njit(cache=True, error_model="numpy")
+def delay_line(ring: np.ndarray, ring_index: np.ndarray, cmd: np.ndarray, out: np.ndarray) -> None:
+    """Pure command delay of ring.shape[0] steps (FIFO); no delay when the ring is empty."""
+    n = ring.shape[0]
+    if n == 0:
+        for j in range(cmd.shape[0]):
+            out[j] = cmd[j]
+        return
+    p = ring_index[0]
+    for j in range(cmd.shape[0]):
+        out[j] = ring[p, j]
+        ring[p, j] = cmd[j]
+    ring_index[0] = (p + 1) % n
+
+
+@numba.njit(cache=True, error_model="numpy")
+def num3_step(
+    s: np.ndarray, ag: float, Ad: np.ndarray, Bd: np.ndarray, Cout: np.ndarray, y: np.ndarray
+) -> None:
+    """Linear structure: y = outputs(s) for ground acc ag, then s ← Ad s + Bd [ag, 0]."""
+    n = s.shape[0]
+    for r in range(Cout.shape[0]):
+        acc = 0.0
+        for j in range(n):
+            acc += Cout[r, j] * s[j]
+        y[r] = acc
+    tmp = np.empty(n)
+    for i in range(n):
+        acc = Bd[i, 0] * ag
+        for j in range(n):
+            acc += Ad[i, j] * s[j]
+        tmp[i] = acc
+    for i in range(n):
+        s[i] = tmp[i]
+
+
+class _SimRigBase:
+    """Shared bookkeeping of the simulated rigs."""
+
+    kind: str
+    command_names: tuple[str, ...]
+    measurement_names: tuple[str, ...]
+
+    def __init__(
+        self,
+        limits: ActuatorLimits,
+        sensor_noise: bool = True,
+        perturb_plant: bool = False,
+        transport_delay_s: float = 0.0,
+    ) -> None:
+        if not (math.isfinite(transport_delay_s) and transport_delay_s >= 0.0):
+            raise ValueError(f"transport_delay_s must be >= 0, got {transport_delay_s}")
+        self.limits = limits
+        self.sensor_noise = bool(sensor_noise)
+        self.perturb_plant = bool(perturb_plant)
+        self.transport_delay_s = float(transport_delay_s)
+        self.setup: RigSetup | None = None
+        self.step_index = 0
+        self.max_abs_command = 0.0
+        self.max_abs_rate = 0.0
+        self.limit_violations = 0
+        self._last_cmd = 0.0
+        self.ring = np.zeros((0, 1))
+        self.ring_index = np.zeros(1, dtype=np.int64)
+        self.closed = False
+
+    def _options(self, setup: RigSetup) -> tuple[bool, bool]:
+        noise = bool(setup.options.get("sensor_noise", self.sensor_noise))
+        perturb = bool(setup.options.get("perturb_plant", self.perturb_plant))
+        return noise, perturb
+
+    def _reset(self, setup: RigSetup, n_cmd: int) -> None:
+        if not (isinstance(setup.rate_hz, int | np.integer) and setup.rate_hz > 0):
+            raise ValueError(f"setup.rate_hz must be a positive integer, got {setup.rate_hz!r}")
+        if setup.n_steps < 0:
+            raise ValueError(f"setup.n_steps must be >= 0, got {setup.n_steps}")
+        self.setup = setup
+        self.step_index = 0
+        self.max_abs_command = 0.0
+        self.max_abs_rate = 0.0
+        self.limit_violations = 0
+        self._last_cmd = 0.0
+        nd = round(self.transport_delay_s * setup.rate_hz)
+        self.ring = np.zeros((nd, n_cmd))
+        self.ring_index = np.zeros(1, dtype=np.int64)
+        self.closed = False
+
+    def _guard(self, command: np.ndarray) -> np.ndarray:
+        """Validate; clip to the stroke and velocity limits (counted as violations)."""
+        if self.setup is None:
+            raise RuntimeError(f"{self.kind}: prepare() must be called before exchange()")
+        cmd = np.array(command, dtype=np.float64).reshape(-1)
+        if cmd.shape != (len(self.command_names),):
+            raise ValueError(
+                f"{self.kind}: command must have {len(self.command_names)} values "
+                f"{self.command_names}, got shape {np.shape(command)}"
+            )
+        if not np.all(np.isfinite(cmd)):
+            raise ValueError(f"{self.kind}: command contains NaN or inf")
+        dt = 1.0 / self.setup.rate_hz
+        lim = self.limits
+        x = float(cmd[0])
+        clipped = min(max(x, -lim.stroke_m), lim.stroke_m)
+        dmax = lim.velocity_m_s * dt
+        clipped = min(max(clipped, self._last_cmd - dmax), self._last_cmd + dmax)
+        if clipped != x:
+            self.limit_violations += 1
+        cmd[0] = clipped
+        self.note_commands(np.array([clipped]))
+        return cmd
+
+    def note_commands(self, commands: np.ndarray) -> None:
+        """Record the largest command and rate that reached the plant (fast path too)."""
+        if commands.size == 0 or self.setup is None:
+            return
+        seq = np.concatenate([[self._last_cmd], commands])
+        self.max_abs_command = max(self.max_abs_command, float(np.max(np.abs(commands))))
+        rate = np.max(np.abs(np.diff(seq))) * self.setup.rate_hz
+        self.max_abs_rate = max(self.max_abs_rate, float(rate))
+        self._last_cmd = float(commands[-1])
+
+    def _row(self) -> int:
+        rows = self._noise_rows()
+        return min(self.step_index, rows - 1)
+
+    def _noise_rows(self) -> int:
+        raise NotImplementedError
+
+    def safe_stop(self, last_command: np.ndarray) -> None:
+        """Ramp the displacement command to 0 at 25 % of the velocity limit, then hold 0.25 s."""
+        if self.setup is None or self.closed:
+            return
+        del last_command  # the rig knows what it last sent; ramp from there
+        rate = self.setup.rate_hz
+        speed = SAFE_STOP_SPEED * self.limits.velocity_m_s
+        n_ramp = math.ceil(abs(self._last_cmd) / (speed / rate)) + 1
+        n_hold = int(SAFE_STOP_HOLD_S * rate)
+        cmd = np.zeros(len(self.command_names))
+        x0 = self._last_cmd
+        for j in range(1, n_ramp + n_hold + self.ring.shape[0] + 1):
+            cmd[0] = x0 * max(0.0, 1.0 - j / n_ramp)
+            self.exchange(cmd)
+
+    def close(self) -> None:
+        """Release the plant arrays."""
+        self.closed = True
+
+
+class SimShakeTable(_SimRigBase):
+    """Case 1: simulated table + specimen (`rtho.rths.plants`), displacement command in m."""
+
+    kind = "sim-shake-table"
+    command_names = ("table_disp_cmd",)
+    measurement_names = TABLE_MEAS_NAMES
+
+    def prepare(self, setup: RigSetup) -> None:
+        """Build the (optionally perturbed) plant and sensor noise for this test's seed."""
+        self._reset(setup, 1)
+        noise, perturb = self._options(setup)
+        self.plant = TablePlant.build(
+            int(setup.rate_hz),
+            int(setup.n_steps),
+            int(setup.seed),
+            self.limits.stroke_m,
+            noise=noise,
+            perturb=perturb,
+        )
+        self.meas = np.zeros(len(TABLE_MEAS_NAMES))
+        self._u = np.zeros(1)
+        self.work = np.zeros(self.plant.x.shape[0])
+
+    def _noise_rows(self) -> int:
+        return self.plant.noise.shape[0]
+
+    def exchange(self, command: np.ndarray) -> np.ndarray:
+        """Hold the command one step, return the sensors at the end of the step."""
+        cmd = self._guard(command)
+        p = self.plant
+        delay_line(self.ring, self.ring_index, cmd, self._u)
+        table_exchange(
+            p.x,
+            self._u[0],
+            p.Ad,
+            p.Bd,
+            p.Cm,
+            p.Dm,
+            p.noise,
+            self._row(),
+            p.qstep,
+            p.qrange,
+            self.meas,
+            self.work,
+        )
+        self.step_index += 1
+        return self.meas.copy()
+
+
+class SimActuatorMR(_SimRigBase):
+    """Case 2: simulated actuator + MR damper; commands [displacement m, current A]."""
+
+    kind = "sim-actuator-mr"
+    command_names = ("actuator_disp_cmd", "damper_current_cmd")
+    measurement_names = ACT_MEAS_NAMES
+
+    def __init__(self, limits: ActuatorLimits, tau_s: float | None = None, **kw: Any) -> None:
+        super().__init__(limits, **kw)
+        self.tau_s = tau_s
+
+    def prepare(self, setup: RigSetup) -> None:
+        """Build the (optionally perturbed) plant and sensor noise for this test's seed."""
+        self._reset(setup, 2)
+        noise, perturb = self._options(setup)
+        self.plant = ActuatorPlant.build(
+            int(setup.rate_hz),
+            int(setup.n_steps),
+            int(setup.seed),
+            self.limits.stroke_m,
+            noise=noise,
+            perturb=perturb,
+            tau_s=self.tau_s,
+        )
+        self.meas = np.zeros(3)
+        self._u = np.zeros(2)
+        self.work = np.zeros((6, 6))
+
+    def _noise_rows(self) -> int:
+        return self.plant.noise.shape[0]
+
+    def _guard(self, command: np.ndarray) -> np.ndarray:
+        cmd = super()._guard(command)
+        cmd[1] = min(max(cmd[1], 0.0), 2.5)  # current driver range 0-2.5 A (physics ref §2.2)
+        return cmd
+
+    def exchange(self, command: np.ndarray) -> np.ndarray:
+        """Hold [x_c, i_cmd] one step (RK4 substeps), return [disp m, force N, current A]."""
+        cmd = self._guard(command)
+        p = self.plant
+        delay_line(self.ring, self.ring_index, cmd, self._u)
+        actuator_exchange(
+            p.s,
+            self._u,
+            p.p,
+            p.mrp,
+            p.nsub,
+            p.h,
+            p.noise,
+            self._row(),
+            p.qstep,
+            p.qrange,
+            self.meas,
+            self.work,
+        )
+        self.step_index += 1
+        return self.meas.copy()
+
+
+class NumericalRig(_SimRigBase):
+    """The whole structure numerical, exchanged one step at a time.
+
+    Case 1: command [ground_acc m/s²], measurements acc_<dof>, disp_<dof>, interface_force of the
+    exact (ZOH) linear model. Case 2: an ideal transfer system: the damper (`rtho.mr_damper`)
+    moves linearly to the commanded displacement over the step; commands [disp m, current A],
+    measurements [disp, force, current], no noise.
+    """
+
+    kind = "numerical"
+    command_names: tuple[str, ...] = ("ground_acc",)
+    measurement_names: tuple[str, ...] = ()
+
+    def prepare(self, setup: RigSetup) -> None:
+        """Build the numerical model for setup.case and setup.params."""
+        rate = int(setup.rate_hz)
+        self.case = setup.case
+        if setup.case == "two-story":
+            if "cb" not in setup.params:
+                raise ValueError("params: case 'two-story' needs 'cb' (N·s/m)")
+            b = two_story(float(setup.params["cb"]))
+            A, B, C, D = b.state_space()
+            ds = discretize(A, B, C, D, 1.0 / rate, hold="zoh")
+            n = b.n
+            rows = [*range(2 * n, 3 * n), *range(0, n)]
+            self.Ad, self.Bd = ds.Ad, ds.Bd
+            cout = np.zeros((2 * n + 1, 2 * n))
+            cout[: 2 * n] = C[rows]
+            m1, m2 = b.M[1, 1], b.M[2, 2]
+            cout[2 * n] = -(m1 * C[2 * n + 1] + m2 * C[2 * n + 2])
+            self.Cout = cout
+            self.s = np.zeros(2 * n)
+            self.command_names = ("ground_acc",)
+            self.measurement_names = (
+                *(f"acc_{d}" for d in b.dof_names),
+                *(f"disp_{d}" for d in b.dof_names),
+                "interface_force",
+            )
+            self._reset(setup, 1)
+            self.ring = np.zeros((0, 1))
+            self.y = np.zeros(2 * n + 1)
+        elif setup.case == "five-story-mr":
+            self.command_names = ("actuator_disp_cmd", "damper_current_cmd")
+            self.measurement_names = ACT_MEAS_NAMES
+            self._reset(setup, 2)
+            self.ring = np.zeros((0, 2))
+            self.mrp = default_params()
+            self.nsub = substeps_for(rate)
+            self.h = 1.0 / (rate * self.nsub)
+            self.s = np.zeros(3)
+            self.y = np.zeros(3)
+            five_story()  # validate the model builds
+        else:
+            raise ValueError(f"setup.case: unknown case {setup.case!r}")
+
+    def _noise_rows(self) -> int:
+        return 1
+
+    def exchange(self, command: np.ndarray) -> np.ndarray:
+        """One step of the numerical model (see the class docstring)."""
+        if self.setup is None:
+            raise RuntimeError("numerical: prepare() must be called before exchange()")
+        cmd = np.array(command, dtype=np.float64).reshape(-1)
+        if cmd.shape != (len(self.command_names),) or not np.all(np.isfinite(cmd)):
+            raise ValueError(f"numerical: command must be {len(self.command_names)} finite values")
+        if self.case == "two-story":
+            num3_step(self.s, float(cmd[0]), self.Ad, self.Bd, self.Cout, self.y)
+        else:
+            cmd = self._guard(cmd)
+            cmd[1] = min(max(cmd[1], 0.0), 2.5)
+            ideal_mr_exchange(self.s, cmd, self.mrp, self.nsub, self.h, self.y)
+        self.step_index += 1
+        return self.y.copy()
+
+    def safe_stop(self, last_command: np.ndarray) -> None:
+        """Nothing physical to stop; the case-2 ideal damper is ramped like a real rig."""
+        if self.setup is not None and getattr(self, "case", "") == "five-story-mr":
+            super().safe_stop(last_command)
+
+
+def make_rig(kind: str, limits: ActuatorLimits | None = None, **config: Any) -> Any:
+    """A rig of `kind` (see RIG_KINDS) with `limits` (default per kind) and config options."""
+    if kind not in RIG_KINDS:
+        raise ValueError(f"kind: unknown rig kind {kind!r}; known: {sorted(RIG_KINDS)}")
+    lim = limits if limits is not None else DEFAULT_LIMITS[kind]
+    if not isinstance(lim, ActuatorLimits):
+        raise ValueError("limits must be an ActuatorLimits")
+    if kind == "sim-shake-table":
+        return SimShakeTable(lim, **config)
+    if kind == "sim-actuator-mr":
+        return SimActuatorMR(lim, **config)
+    return NumericalRig(lim, **config)

@@ -1,0 +1,108 @@
+"""RTHS benchmark evaluation criteria (J1-J5) and loop timing statistics.
+
+Definitions follow the virtual RTHS benchmark's `F4_evaluation.m` (rths_anchors §3): J1 is the
+tracking delay in ms from the maximum of the cross-correlation of measured x and target x_t over
+lags 0-49 samples (covariance over one fixed target window, ours), refined to a fraction of a sample by parabolic interpolation (ours) so it
+resolves delays below one sample; J2 = RMS(x - x_t)/RMS(x_t) %, J3 = max|x - x_t|/max|x_t| %;
+J4/J5 the RMS / peak error of the interface displacement against a reference (fully numerical)
+run. RMS here is the root mean square (the benchmark's std differs only by the mean).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+MAX_LAG = 49  # benchmark: lags 0..49 samples
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x)))) if x.size else math.nan
+
+
+def tracking_delay_ms(
+    target: np.ndarray, measured: np.ndarray, dt: float, signed: bool = False
+) -> float:
+    """J1 (ms): lag of the max cross-correlation over 0..49 samples, parabolic sub-sample.
+
+    With `signed` a lead (measured ahead of target) below half a sample is reported negative.
+    """
+    xt = np.asarray(target, dtype=np.float64)
+    xm = np.asarray(measured, dtype=np.float64)
+    n = min(xt.size, xm.size)
+    if n <= MAX_LAG + 2 or not (np.all(np.isfinite(xt[:n])) and np.all(np.isfinite(xm[:n]))):
+        return math.nan
+    # remove the target's linear trend from both signals (ours): a drifting interface displacement
+    # would otherwise put the correlation maximum at the end of the lag range
+    ramp = np.arange(n, dtype=np.float64)
+    coef = np.polyfit(ramp, xt[:n], 1)
+    xt = xt[:n] - np.polyval(coef, ramp)
+    xm = xm[:n] - np.polyval(coef, ramp)
+    lags = np.arange(-1, MAX_LAG + 2)
+    # covariance over the same target window for every lag (ours): no edge bias between lags
+    m = n - (MAX_LAG + 2)
+    win = np.full(m, 1.0 / m)
+    seg = xt[1 : 1 + m]
+    seg = (seg - np.dot(win, seg)) * win  # weighted covariance, not raw products
+    corr = np.empty(lags.size)
+    for i, lag in enumerate(lags):
+        other = xm[1 + lag : 1 + lag + m]
+        corr[i] = np.dot(seg, other - np.dot(win, other))
+    inside = slice(1, MAX_LAG + 2)  # lags 0..49
+    i_best = 1 + int(np.argmax(corr[inside]))
+    c_m, c_0, c_p = corr[i_best - 1], corr[i_best], corr[i_best + 1]
+    den = c_m - 2.0 * c_0 + c_p
+    frac = 0.5 * (c_m - c_p) / den if den < 0.0 else 0.0
+    frac = float(np.clip(frac, -0.5, 0.5))
+    lag = float(lags[i_best]) + frac
+    return (lag if signed else max(lag, 0.0)) * dt * 1e3
+
+
+def tracking_criteria(
+    target: np.ndarray, measured: np.ndarray, dt: float, reference: np.ndarray | None = None
+) -> dict[str, float]:
+    """J1_ms, J2_pct, J3_pct and, with a reference interface history, J4_pct and J5_pct."""
+    xt = np.asarray(target, dtype=np.float64)
+    xm = np.asarray(measured, dtype=np.float64)
+    e = xm - xt
+    peak_t = float(np.max(np.abs(xt))) if xt.size else math.nan
+    out = {
+        "J1_ms": tracking_delay_ms(xt, xm, dt),
+        "J1_signed_ms": tracking_delay_ms(xt, xm, dt, signed=True),
+        "J2_pct": 100.0 * _rms(e) / _rms(xt) if _rms(xt) > 0 else math.nan,
+        "J3_pct": 100.0 * float(np.max(np.abs(e))) / peak_t if peak_t > 0 else math.nan,
+    }
+    if reference is not None:
+        ref = np.asarray(reference, dtype=np.float64)
+        n = min(ref.size, xm.size)
+        er = xm[:n] - ref[:n]
+        out["J4_pct"] = 100.0 * _rms(er) / _rms(ref[:n]) if _rms(ref[:n]) > 0 else math.nan
+        pr = float(np.max(np.abs(ref[:n]))) if n else math.nan
+        out["J5_pct"] = 100.0 * float(np.max(np.abs(er))) / pr if pr > 0 else math.nan
+    return {k: float(v) for k, v in out.items()}
+
+
+def timing_stats(
+    lateness_s: np.ndarray | None, n_steps: int, dt: float, wall_s: float, paced: bool
+) -> dict[str, Any]:
+    """Per-step lateness statistics (paced) and the speed relative to real time."""
+    sim_s = n_steps * dt
+    out: dict[str, Any] = {
+        "steps": int(n_steps),
+        "paced": bool(paced),
+        "wall_s": float(wall_s),
+        "x_real_time": float(sim_s / wall_s) if wall_s > 0 else math.inf,
+        "max_lateness_s": 0.0,
+        "p50_lateness_s": 0.0,
+        "p99_lateness_s": 0.0,
+        "overruns": 0,
+    }
+    if lateness_s is not None and len(lateness_s):
+        late = np.asarray(lateness_s, dtype=np.float64)
+        out["max_lateness_s"] = float(np.max(late))
+        out["p50_lateness_s"] = float(np.percentile(late, 50))
+        out["p99_lateness_s"] = float(np.percentile(late, 99))
+        out["overruns"] = int(np.count_nonzero(late > dt))
+    return out

@@ -1,0 +1,109 @@
+"""Pre-test stability gate and online divergence detector."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rtho.catalog import load_record
+from rtho.ground_motions import GroundMotion
+from rtho.rths.identification import identify
+from rtho.rths.loop import TestRequest, run_test
+from rtho.rths.rigs import make_rig
+from rtho.rths.stability import check_stability, critical_delay
+
+
+def _exact_sdof(m: float, c: float, kn: float, ke: float) -> float:
+    """Exact SDOF critical delay (rths_anchors §4)."""
+    wc2 = (2 * m * kn - c**2 + math.sqrt(c**4 - 4 * m * kn * c**2 + 4 * m**2 * ke**2)) / (2 * m**2)
+    wc = math.sqrt(wc2)
+    ang = math.atan2(c * wc, m * wc2 - kn) % (2 * math.pi)
+    return ang / wc
+
+
+def test_critical_delay_matches_exact_sdof_formula() -> None:
+    m, kn, ke = 1000.0, 0.4e6, 1.2e6  # rths_anchors §4 worked example
+    c = 2 * 0.02 * math.sqrt((kn + ke) * m)
+    phys = (np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.array([[-ke, 0.0]]))
+    tau = critical_delay(np.array([[m]]), np.array([[c]]), np.array([[kn]]), phys)
+    assert tau == pytest.approx(_exact_sdof(m, c, kn, ke), rel=0.01)
+    assert tau == pytest.approx(1.33e-3, rel=0.05)  # anchors: 1.33 ms
+
+
+@pytest.fixture(scope="module")
+def slow_link() -> tuple[object, dict]:
+    rig = make_rig("sim-shake-table", transport_delay_s=0.016)
+    return rig, identify(rig, 1024, 30.0, seed=0)
+
+
+@pytest.fixture(scope="module")
+def record() -> GroundMotion:
+    gm = load_record("LA02-standin")
+    return GroundMotion("LA02-standin-20s", gm.dt, gm.acc[:2000])
+
+
+def test_gate_refuses_a_candidate_that_diverges(slow_link, record) -> None:
+    rig, ident = slow_link
+    params = {"cb": 1.0}  # below the seed's lower bound
+    decision = check_stability("two-story", params, ident, 1024, compensation=False)
+    assert not decision.ok
+    assert "unstable" in decision.reason and "c_b" in decision.reason
+    gated = run_test(
+        TestRequest(
+            "two-story",
+            "rths",
+            params,
+            record,
+            0.1,
+            identification=ident,
+            options={"compensation": False},
+        ),
+        rig=rig,
+    )
+    assert gated.status == "refused"
+    assert gated.channels.n_samples == 0
+    ungated = run_test(
+        TestRequest(
+            "two-story",
+            "rths",
+            params,
+            record,
+            0.1,
+            identification=ident,
+            options={"compensation": False, "gate": False},
+        ),
+        rig=rig,
+    )
+    assert ungated.status == "aborted"  # the online detector / interlocks stopped it
+    err = np.abs(ungated.channels["target_disp"] - ungated.channels["measured_disp"])
+    k = ungated.channels.n_samples
+    assert np.max(err[-k // 5 :]) > 20.0 * np.max(err[: k // 5])  # growing oscillation
+    assert rig.max_abs_command <= rig.limits.stroke_m
+
+
+def test_gate_accepts_in_bounds_candidates_with_compensation(slow_link) -> None:
+    rig = make_rig("sim-shake-table")
+    ident = identify(rig, 1024, 30.0, seed=0)
+    for cb in (4.55, 61.4, 201.73):  # seed-study bounds
+        decision = check_stability("two-story", {"cb": cb}, ident, 1024, compensation=True)
+        assert decision.ok, decision.reason
+        assert decision.margin >= 2.0
+    # the slow link with compensation on is still accepted (the model absorbs the delay)
+    _, slow_ident = slow_link
+    assert check_stability("two-story", {"cb": 61.4}, slow_ident, 1024).ok
+
+
+def test_gate_without_identification_refuses() -> None:
+    decision = check_stability("two-story", {"cb": 61.4}, None, 1024)
+    assert not decision.ok and "identification" in decision.reason
+
+
+def test_case2_gate_needs_compensation() -> None:
+    rig = make_rig("sim-actuator-mr")
+    ident = identify(rig, 1024, 30.0, seed=0)
+    params = {"eta": 0.272, "omega_f": 4.2327}
+    assert check_stability("five-story-mr", params, ident, 1024, compensation=True).ok
+    off = check_stability("five-story-mr", params, ident, 1024, compensation=False)
+    assert not off.ok and off.details["critical_delay_ms"] < 2 * off.details["expected_delay_ms"]

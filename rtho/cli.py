@@ -1,7 +1,7 @@
 """The `rtho` console script: one entry point for the lab, the server and the rig agent.
 
 Subcommands are loaded lazily: the science commands (`simulate`, `optimize`, `identify`,
-`records`) live in `rtho.commands`; `serve`, `db`, `token` and `demo` live in the server package
+`records`) live in `rtho.commands` and `report` in `rtho.report`; `serve`, `db`, `token` and `demo` live in the server package
 and `agent` in the rig-agent package. This module is the only place in `rtho` that names those
 packages, and it imports them only when their command runs, so the science core itself never
 imports a web, database or HTTP library.
@@ -26,6 +26,7 @@ LAZY_COMMANDS: dict[str, tuple[str, str]] = {
     "optimize": ("rtho.commands:optimize", "Run a whole study in-process (OPT-SIM)."),
     "identify": ("rtho.commands:identify", "Identify a rig's plant from a white-noise test."),
     "records": ("rtho.commands:records", "List the ground-motion records in the catalog."),
+    "report": ("rtho.report:report", "Write an HTML report comparing two studies (seed Table 2)."),
 }
 
 

@@ -312,6 +312,12 @@ def _spec_from_options(
     type=click.Choice(["numerical", "rths"]),
     help="numerical (OPT-SIM) or simulated RTHS (RTHO on a simulated rig).",
 )
+@click.option(
+    "--seed-from",
+    "seed_from",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Start at the optimum of a finished study (a JSON file from --out), e.g. OPT-SIM.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the final result as JSON.")
 @click.option(
     "--out",
@@ -326,6 +332,7 @@ def optimize(
     settings: tuple[str, ...],
     seed: int | None,
     mode: str | None,
+    seed_from: Path | None,
     as_json: bool,
     out: Path | None,
 ) -> None:
@@ -339,6 +346,18 @@ def optimize(
     from rtho.rths.loop import TestRequest, run_test
 
     spec = _spec_from_options(spec_path, case, records, optimizer, seed, mode, settings)
+    if seed_from is not None:
+        from rtho.spec import seeded_spec
+
+        source = json.loads(seed_from.read_text())
+        if source.get("case") != spec.case or not source.get("best_params"):
+            raise click.BadParameter(
+                f"{seed_from} is not a finished {spec.case} study", param_hint="--seed-from"
+            )
+        try:
+            spec = seeded_spec(spec, source["best_params"])
+        except (ValueError, ValidationError) as exc:
+            raise click.BadParameter(str(exc), param_hint="--seed-from") from exc
     cache: dict[str, Any] = {}
 
     def evaluate(task: Any) -> dict[str, Any]:

@@ -169,6 +169,11 @@ class StudySpec(BaseModel):
     rate_hz: int = Field(default=1024, ge=256, le=4096)
     options: RTHSOptions = Field(default_factory=RTHSOptions)
     max_tests: int | None = Field(default=None, ge=1, le=1_000_000)
+    seed_from_study: int | None = Field(
+        default=None,
+        ge=1,
+        description="id of a finished study of the same case whose optimum starts this one",
+    )
 
     @model_validator(mode="after")
     def _defaults_and_names(self) -> StudySpec:
@@ -220,6 +225,35 @@ def per_test_seed(study_seed: int, generation: int, candidate_index: int, record
     """Reproducible per-test seed (noise, plant perturbation), whichever agent runs the test."""
     seq = np.random.SeedSequence([study_seed, generation, candidate_index, record_index])
     return int(seq.generate_state(1, dtype=np.uint32)[0])
+
+
+# Optimizer setting that carries a model-informed start, per optimizer (see rtho/optimizers).
+START_SETTING = {
+    "pso": "initial_positions",
+    "spso2011": "initial_positions",
+    "bo": "initial_points",
+    "cmaes": "initial_mean",
+}
+
+
+def seeded_spec(spec: StudySpec, start: dict[str, float]) -> StudySpec:
+    """The spec with its optimizer started at `start` (e.g. the OPT-SIM optimum).
+
+    A study seeded from a finished numerical study spends its first test where the model says
+    the optimum is, so the experimental campaign spends its tests on the model's error.
+    """
+    key = START_SETTING.get(spec.optimizer.name)
+    if key is None:
+        raise ValueError(f"optimizer {spec.optimizer.name!r} cannot be seeded with a start point")
+    if sorted(start) != sorted(spec.bounds):
+        raise ValueError(f"start point {start} does not match the variables {sorted(spec.bounds)}")
+    data = spec.model_dump()
+    settings = dict(data["optimizer"]["settings"])
+    settings[key] = dict(start) if key == "initial_mean" else [dict(start)]
+    data["optimizer"]["settings"] = settings
+    return StudySpec.model_validate(
+        data, context={"allow_files": True, "record_ids": [r.id for r in spec.records or []]}
+    )
 
 
 def load_spec(path: str | Path, context: dict[str, Any] | None = None) -> StudySpec:

@@ -10,8 +10,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from rtho.optimizers.base import Evaluation, better
-from rtho.spec import StudySpec
-from server.api.deps import Operator, State, Viewer, validation_error
+from rtho.spec import StudySpec, seeded_spec
+from server.api.deps import Operator, State, Viewer, field_error, validation_error
 from server.engine import decode_json
 from server.models import Candidate, Record, Result, Study, TestJob
 
@@ -87,9 +87,32 @@ def create_study(
         )
     except ValidationError as exc:
         raise validation_error(exc) from exc
+    if spec.seed_from_study is not None:
+        spec = _seed_from_study(state, spec)
     study_id = state.engine.create_study(spec)
     with state.db.read_session() as session:
         return study_detail(session, _study(session, study_id))
+
+
+def _seed_from_study(state: Any, spec: StudySpec) -> StudySpec:
+    """Start `spec`'s optimizer at the optimum of a finished study of the same case (422 if not)."""
+
+    def refuse(msg: str) -> Exception:
+        return field_error(["body", "seed_from_study"], msg)
+
+    with state.db.read_session() as session:
+        source = session.get(Study, spec.seed_from_study)
+        if source is None:
+            raise refuse(f"study {spec.seed_from_study} not found")
+        if source.status != "completed" or not source.best:
+            raise refuse(f"study {source.id} is {source.status}, not completed with an optimum")
+        if source.case != spec.case:
+            raise refuse(f"study {source.id} is case {source.case}, this study is {spec.case}")
+        best = dict(source.best["params"])
+    try:
+        return seeded_spec(spec, best)
+    except (ValueError, ValidationError) as exc:
+        raise refuse(str(exc)) from exc
 
 
 @router.get("")

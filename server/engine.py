@@ -730,6 +730,8 @@ class Engine:
                         "metrics": {
                             k: upload.metrics.get(k) for k in ("peak_abs_acc", "peak_drift")
                         },
+                        # safety events travel with the result so the dashboard can show them
+                        "safety_events": list(upload.meta.get("safety_events") or [])[:20],
                     },
                 )
                 session.flush()

@@ -24,15 +24,17 @@ def _rtho_invocations(command: list[str]) -> list[list[str]]:
 
 def _parse(argv: list[str]) -> None:
     """Parse argv with the real click commands (validates names, options and choices)."""
-    ctx = main.make_context("rtho", list(argv), resilient_parsing=False)
     cmd: click.Command = main
-    args = ctx.protected_args + ctx.args
-    while isinstance(cmd, click.Group) and args:
-        sub = cmd.get_command(ctx, args[0])
-        assert sub is not None, f"unknown rtho subcommand {args[0]!r} in {argv}"
-        ctx = sub.make_context(args[0], list(args[1:]), parent=ctx)
+    rest = list(argv)
+    ctx = click.Context(main, info_name="rtho")
+    while isinstance(cmd, click.Group):
+        assert rest, f"missing subcommand in {argv}"
+        name = rest.pop(0)
+        sub = cmd.get_command(ctx, name)
+        assert sub is not None, f"unknown rtho subcommand {name!r} in {argv}"
+        ctx = click.Context(sub, info_name=name, parent=ctx)
         cmd = sub
-        args = (ctx.protected_args + ctx.args) if isinstance(sub, click.Group) else []
+    cmd.make_context(cmd.name or "rtho", rest, parent=ctx.parent)
 
 
 def test_compose_services_use_valid_rtho_commands() -> None:

@@ -61,6 +61,9 @@ EXIT_INTERRUPTED = 130  # conventional exit status after SIGINT
 #: HTTP answers after which a delivery is retried later (server busy, auth being fixed, ...);
 #: any other 4xx is final (stale lease, test gone) and the entry goes to outbox/rejected/.
 RETRY_STATUSES = frozenset({401, 403, 408, 425, 429})
+#: A 401/403 is retried (a token being fixed), but only this many times: after that the entry
+#: goes to outbox/rejected/ so the agent goes back to claiming work instead of waiting forever.
+MAX_AUTH_RETRIES = 10
 LEASE_LOST_STATUSES = frozenset({404, 409, 410})
 
 
@@ -443,7 +446,8 @@ class Agent:
                 )
                 return False
             except ApiError as exc:
-                if exc.status >= 500 or exc.status in RETRY_STATUSES:
+                auth_exhausted = exc.status in (401, 403) and entry.attempts >= MAX_AUTH_RETRIES
+                if (exc.status >= 500 or exc.status in RETRY_STATUSES) and not auth_exhausted:
                     self.outbox.record_attempt(entry, str(exc))
                     self.log.warning("delivery of test %s deferred: %s", entry.test_id, exc)
                     return False

@@ -410,7 +410,11 @@ class Engine:
             why = f"test {test.id} {result.status}: {result.reason or 'no reason given'}"
             return {"peak_abs_acc": None, "peak_drift": None}, why
         channels = Channels.from_npz_bytes(self.blobs.get(result.blob_sha256))
-        return test_metrics(channels), None
+        metrics = test_metrics(channels)
+        peaks = (metrics.get("peak_abs_acc"), metrics.get("peak_drift"))
+        if not all(isinstance(v, float) and math.isfinite(v) for v in peaks):
+            return metrics, f"test {test.id}: the measured channels give no finite peak"
+        return metrics, None
 
     def _advance(self, session: Session, study: Study) -> bool:
         """Score and tell the current generation if all its tests are finished."""
@@ -615,11 +619,23 @@ class Engine:
         self.bus.notify()
         return job
 
-    def _owned(self, session: Session, test: TestJob, user_id: int | None) -> None:
+    def _owned(
+        self, session: Session, test: TestJob, user_id: int | None, lease_token: str
+    ) -> None:
+        """Refuse an agent token acting on a test another agent token holds.
+
+        A token that is no longer the test's lease (the test was re-claimed by another agent
+        after this one's lease expired) answers 409 like any stale lease, so the old holder
+        gives up its result instead of retrying a 403 forever.
+        """
         if user_id is None or test.agent_id is None:
             return
         agent = session.get(Agent, test.agent_id)
         if agent is not None and agent.user_id not in (None, user_id):
+            if test.lease_token != lease_token:
+                raise queue.LeaseError(
+                    f"lease token is no longer current: test {test.id} was re-claimed"
+                )
             raise queue.NotYours(f"test {test.id} is held by another agent")
 
     def heartbeat(
@@ -628,7 +644,7 @@ class Engine:
         """Extend a lease; command "stop" when the study asked for an immediate pause/stop."""
         with self.db.session() as session:
             test = queue.get_test(session, test_id, for_update=True)
-            self._owned(session, test, user_id)
+            self._owned(session, test, user_id, lease_token)
             study = session.get(Study, test.study_id)
             assert study is not None
             expires = queue.heartbeat(
@@ -653,7 +669,7 @@ class Engine:
             peek = queue.get_test(session, test_id)
             study = self._lock_study(session, peek.study_id)
             test = queue.get_test(session, test_id, for_update=True)
-            self._owned(session, test, user_id)
+            self._owned(session, test, user_id, lease_token)
             requested = study.status == "stopping" or (
                 study.status == "pausing" and study.pause_mode == "immediate"
             )
@@ -691,8 +707,14 @@ class Engine:
         metrics: dict[str, Any] = {}
         if status == "completed":
             try:
-                metrics = json_safe(test_metrics(Channels.from_npz_bytes(blob)))
-            except (ChannelsFormatError, ValueError) as exc:
+                channels = Channels.from_npz_bytes(blob)
+                if channels.n_samples == 0:
+                    raise ValueError("the file holds no samples")
+                for name, values in channels.data.items():
+                    if not np.all(np.isfinite(values)):
+                        raise ValueError(f"channel {name!r} has non-finite samples")
+                metrics = json_safe(test_metrics(channels))
+            except (ChannelsFormatError, ValueError, KeyError) as exc:
                 raise queue.BadResult(f"channels: {exc}") from exc
         return Upload(meta=meta, blob=blob, metrics=metrics)
 
@@ -708,7 +730,7 @@ class Engine:
             peek = queue.get_test(session, test_id)
             study = self._lock_study(session, peek.study_id)
             test = queue.get_test(session, test_id, for_update=True)
-            self._owned(session, test, user_id)
+            self._owned(session, test, user_id, str(upload.meta.get("lease_token") or ""))
             accepted = queue.accept_result(
                 session,
                 test,

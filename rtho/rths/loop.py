@@ -77,10 +77,10 @@ DIVERGENCE_LIMITS = {"two-story": (0.02, 0.10), "five-story-mr": (0.05, 0.30)}
 
 C1_CHANNELS = (
     ("t", "s"),
-    ("ground_acc", "m/s²"),
-    ("acc_base", "m/s²"),
-    ("acc_floor1", "m/s²"),
-    ("acc_floor2", "m/s²"),
+    ("ground_acc", "m/s^2"),
+    ("acc_base", "m/s^2"),
+    ("acc_floor1", "m/s^2"),
+    ("acc_floor2", "m/s^2"),
     ("disp_base", "m"),
     ("disp_floor1", "m"),
     ("disp_floor2", "m"),
@@ -91,10 +91,10 @@ C1_CHANNELS = (
 )
 C1_NUM_CHANNELS = (
     ("t", "s"),
-    ("ground_acc", "m/s²"),
-    ("acc_base", "m/s²"),
-    ("acc_floor1", "m/s²"),
-    ("acc_floor2", "m/s²"),
+    ("ground_acc", "m/s^2"),
+    ("acc_base", "m/s^2"),
+    ("acc_floor1", "m/s^2"),
+    ("acc_floor2", "m/s^2"),
     ("disp_base", "m"),
     ("disp_floor1", "m"),
     ("disp_floor2", "m"),
@@ -103,8 +103,8 @@ C1_NUM_CHANNELS = (
 C2_DOFS = ("base", "floor1", "floor2", "floor3", "floor4", "floor5")
 C2_CHANNELS = (
     ("t", "s"),
-    ("ground_acc", "m/s²"),
-    *((f"acc_{d}", "m/s²") for d in C2_DOFS),
+    ("ground_acc", "m/s^2"),
+    *((f"acc_{d}", "m/s^2") for d in C2_DOFS),
     *((f"disp_{d}", "m") for d in C2_DOFS),
     ("target_disp", "m"),
     ("measured_disp", "m"),

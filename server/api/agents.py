@@ -10,7 +10,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select
 
 from rtho.spec import required_rig_kind
-from server.api.deps import AgentPrincipal, State, Viewer
+from server.api.deps import AgentPrincipal, DbId, State, Viewer
 from server.models import Agent
 
 router = APIRouter(prefix="/api/agents", tags=["agents"])
@@ -67,7 +67,7 @@ def register(body: RegisterBody, principal: AgentPrincipal, state: State) -> dic
 
 
 @router.post("/{agent_id}/claim", response_model=None)
-def claim(agent_id: int, principal: AgentPrincipal, state: State) -> dict[str, Any] | Response:
+def claim(agent_id: DbId, principal: AgentPrincipal, state: State) -> dict[str, Any] | Response:
     """The next test for this agent's rig kind (200), or 204 when there is none."""
     job = state.engine.claim(agent_id, principal.user_id)
     if job is None:

@@ -9,7 +9,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Query, Request
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
@@ -120,6 +121,11 @@ def field_error(
     """A single 422 error naming a field."""
     return RequestValidationError([{"type": kind, "loc": loc, "msg": msg}])
 
+
+# Ids are int32 in the schema (PostgreSQL INTEGER); a larger one is a 422, not a driver error.
+MAX_ID = 2**31 - 1
+DbId = Annotated[int, PathParam(ge=1, le=MAX_ID)]
+DbIdQuery = Annotated[int | None, Query(ge=1, le=MAX_ID)]
 
 State = Annotated[AppState, Depends(get_state)]
 Viewer = Annotated[Principal, Depends(require("viewer"))]

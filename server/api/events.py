@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import StreamingResponse
 
-from server.api.deps import State, Viewer
+from server.api.deps import DbIdQuery, State, Viewer
 from server.events import EventBus, event_dict
 
 router = APIRouter(prefix="/api/events", tags=["events"])
@@ -17,8 +17,8 @@ router = APIRouter(prefix="/api/events", tags=["events"])
 async def stream(
     request: Request,
     *,
-    study_id: int | None = None,
-    after_id: Annotated[int | None, Query(ge=0)] = None,
+    study_id: DbIdQuery = None,
+    after_id: Annotated[int | None, Query(ge=0, le=2**31 - 1)] = None,
     last_event_id: Annotated[str | None, Header()] = None,
     _: Viewer,
     state: State,
@@ -45,8 +45,8 @@ async def stream(
 @router.get("/log")
 def log(
     *,
-    study_id: int | None = None,
-    after_id: Annotated[int, Query(ge=0)] = 0,
+    study_id: DbIdQuery = None,
+    after_id: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 200,
     _: Viewer,
     state: State,

@@ -43,7 +43,7 @@ def _preview(dt: float, acc: np.ndarray) -> dict[str, Any]:
         "dt": dt * step,
         "t": (np.arange(acc.size)[::step] * dt).tolist(),
         "acceleration": acc[::step].astype(float).tolist(),
-        "unit": "m/s²",
+        "unit": "m/s^2",
     }
 
 

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from rtho.optimizers.base import Evaluation, better
 from rtho.spec import StudySpec, seeded_spec
-from server.api.deps import Operator, State, Viewer, field_error, validation_error
+from server.api.deps import DbId, Operator, State, Viewer, field_error, validation_error
 from server.engine import decode_json
 from server.models import Candidate, Record, Result, Study, TestJob
 
@@ -124,14 +124,14 @@ def list_studies(_: Viewer, state: State) -> list[dict[str, Any]]:
 
 
 @router.get("/{study_id}")
-def get_study(study_id: int, _: Viewer, state: State) -> dict[str, Any]:
+def get_study(study_id: DbId, _: Viewer, state: State) -> dict[str, Any]:
     """One study with its spec, status, generation and best."""
     with state.db.read_session() as session:
         return study_detail(session, _study(session, study_id))
 
 
 @router.get("/{study_id}/candidates")
-def candidates(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
+def candidates(study_id: DbId, _: Viewer, state: State) -> list[dict[str, Any]]:
     """Every candidate of the study, by generation and index."""
     with state.db.read_session() as session:
         _study(session, study_id)
@@ -157,7 +157,7 @@ def candidates(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
 
 
 @router.get("/{study_id}/tests")
-def tests(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
+def tests(study_id: DbId, _: Viewer, state: State) -> list[dict[str, Any]]:
     """Every test of the study with its status and server-computed metrics."""
     with state.db.read_session() as session:
         _study(session, study_id)
@@ -190,7 +190,7 @@ def tests(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
 
 
 @router.get("/{study_id}/history")
-def history(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
+def history(study_id: DbId, _: Viewer, state: State) -> list[dict[str, Any]]:
     """Per scored generation: positions, objectives, feasibility and the best so far."""
     with state.db.read_session() as session:
         _study(session, study_id)
@@ -234,7 +234,7 @@ def history(study_id: int, _: Viewer, state: State) -> list[dict[str, Any]]:
 
 @router.post("/{study_id}/pause")
 def pause(
-    study_id: int, body: PauseRequest | None = None, *, _: Operator, state: State
+    study_id: DbId, body: PauseRequest | None = None, *, _: Operator, state: State
 ) -> dict[str, Any]:
     """Deferred or immediate pause (409 if the study cannot pause now)."""
     state.engine.pause(study_id, (body or PauseRequest()).mode)
@@ -242,14 +242,14 @@ def pause(
 
 
 @router.post("/{study_id}/resume")
-def resume(study_id: int, _: Operator, state: State) -> dict[str, Any]:
+def resume(study_id: DbId, _: Operator, state: State) -> dict[str, Any]:
     """Continue a paused study exactly where its optimizer stood."""
     state.engine.resume(study_id)
     return get_study(study_id, _, state)
 
 
 @router.post("/{study_id}/stop")
-def stop(study_id: int, _: Operator, state: State) -> dict[str, Any]:
+def stop(study_id: DbId, _: Operator, state: State) -> dict[str, Any]:
     """Stop for good: in-flight tests are told to stop, queued ones cancelled."""
     state.engine.stop(study_id)
     return get_study(study_id, _, state)

@@ -11,7 +11,7 @@ from pydantic import BaseModel, Field, ValidationError
 from sqlalchemy import select
 
 from rtho.channels import Channels
-from server.api.deps import AgentPrincipal, AppState, State, Viewer, field_error
+from server.api.deps import AgentPrincipal, AppState, DbId, State, Viewer, field_error
 from server.client import ResultMeta
 from server.engine import json_safe
 from server.models import Result, TestJob
@@ -43,7 +43,7 @@ def _result(state: AppState, test_id: int) -> tuple[TestJob, Result | None]:
 
 
 @router.get("/{test_id}")
-def get_test(test_id: int, _: Viewer, state: State) -> dict[str, Any]:
+def get_test(test_id: DbId, _: Viewer, state: State) -> dict[str, Any]:
     """The test and its result (server metrics, tracking, timing, safety events)."""
     test, result = _result(state, test_id)
     out: dict[str, Any] = {
@@ -83,7 +83,7 @@ def get_test(test_id: int, _: Viewer, state: State) -> dict[str, Any]:
 
 @router.get("/{test_id}/channels", response_model=None)
 def channels(
-    test_id: int,
+    test_id: DbId,
     *,
     format: Literal["csv", "npz", "json"] = "json",
     max_points: Annotated[int | None, Query(ge=2, le=1_000_000)] = None,
@@ -114,7 +114,7 @@ def channels(
 
 @router.post("/{test_id}/heartbeat")
 def heartbeat(
-    test_id: int, body: LeaseBody, principal: AgentPrincipal, state: State
+    test_id: DbId, body: LeaseBody, principal: AgentPrincipal, state: State
 ) -> dict[str, Any]:
     """Extend the lease; answers command "stop" on an immediate pause or stop."""
     return state.engine.heartbeat(test_id, body.lease_token, principal.user_id)
@@ -122,7 +122,7 @@ def heartbeat(
 
 @router.post("/{test_id}/interrupted")
 def interrupted(
-    test_id: int, body: InterruptedBody, principal: AgentPrincipal, state: State
+    test_id: DbId, body: InterruptedBody, principal: AgentPrincipal, state: State
 ) -> dict[str, Any]:
     """The agent stopped the test safely before its end: it is re-queued whole."""
     return state.engine.interrupted(test_id, body.lease_token, body.reason, principal.user_id)
@@ -130,7 +130,7 @@ def interrupted(
 
 @router.post("/{test_id}/result")
 async def result(
-    test_id: int,
+    test_id: DbId,
     meta: Annotated[str, Form(description="ResultMeta as JSON")],
     channels: Annotated[UploadFile, File(description="Channels NPZ")],
     principal: AgentPrincipal,

@@ -10,10 +10,17 @@ imports a web, database or HTTP library.
 from __future__ import annotations
 
 import importlib
+import os
 
-import click
+# One BLAS/OpenMP thread per process (ours): RTHO's matrices are tiny, and thread pools that
+# wake up next to a fixed-step real-time loop cost far more than they give; set before numpy
+# is imported by any subcommand. An explicit setting in the environment still wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from rtho import __version__
+import click  # noqa: E402
+
+from rtho import __version__  # noqa: E402
 
 # name -> ("module:attribute", one-line help shown in `rtho --help`)
 LAZY_COMMANDS: dict[str, tuple[str, str]] = {

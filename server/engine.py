@@ -18,14 +18,15 @@ An illegal transition raises `IllegalTransition` (HTTP 409).
   counted half-done); when none is claimed the study is `paused`.
 - Stop: like an immediate pause, then queued tests are `cancelled` and the study is `stopped`
   with its best so far.
-- Failed: an error while advancing a generation (e.g. a corrupted channels blob) rolls back
+- Failed: an error while advancing a generation (e.g. in the optimizer) rolls back
   only the advance (a savepoint), keeps the accepted result and moves the study to `failed`
   with the error as its `stop_reason`.
 - Resume: `running` again; the optimizer state, candidates and tests are all in the database,
   so the study continues exactly where it stood (also after a server restart).
 
-When the last test of the current generation is finished, `_advance` recomputes every test's
-metrics from the stored channels (`rtho.objectives.test_metrics`), scores the candidates with
+When the last test of the current generation is finished, `_advance` collects every test's
+metrics, which the server recomputed from the uploaded channels (`rtho.objectives.test_metrics`)
+when it accepted the result, scores the candidates with
 `rtho.campaign.score_generation` (so `score_candidate` with the spec's drift limit), tells the
 optimizer, asks the next batch and persists the optimizer state, the scores and the next
 generation's candidates and tests in the same transaction as the upload that finished the
@@ -402,17 +403,21 @@ class Engine:
     # -- generations ----------------------------------------------------------------------------
 
     def _metrics_of(self, session: Session, test: TestJob) -> tuple[dict[str, Any], str | None]:
-        """Server metrics of one finished test, recomputed from its stored channels."""
+        """Server metrics of one finished test.
+
+        They were recomputed by the server from the uploaded channels (checksum verified) when
+        the result was accepted (`verify_upload`), never taken from the agent, so the generation
+        can be scored without re-reading and re-filtering every blob under the study lock.
+        """
         if test.status == queue.FAILED:
             return {"peak_abs_acc": None, "peak_drift": None}, test.fail_reason or "test failed"
         result = session.execute(select(Result).where(Result.test_id == test.id)).scalar_one()
         if result.status != "completed":
             why = f"test {test.id} {result.status}: {result.reason or 'no reason given'}"
             return {"peak_abs_acc": None, "peak_drift": None}, why
-        channels = Channels.from_npz_bytes(self.blobs.get(result.blob_sha256))
-        metrics = test_metrics(channels)
+        metrics = dict(result.metrics or {})
         peaks = (metrics.get("peak_abs_acc"), metrics.get("peak_drift"))
-        if not all(isinstance(v, float) and math.isfinite(v) for v in peaks):
+        if not all(isinstance(v, int | float) and math.isfinite(v) for v in peaks):
             return metrics, f"test {test.id}: the measured channels give no finite peak"
         return metrics, None
 

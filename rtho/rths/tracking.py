@@ -22,12 +22,11 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x)))) if x.size else math.nan
 
 
-def tracking_delay_ms(
-    target: np.ndarray, measured: np.ndarray, dt: float, signed: bool = False
-) -> float:
-    """J1 (ms): lag of the max cross-correlation over 0..49 samples, parabolic sub-sample.
+def tracking_lag_samples(target: np.ndarray, measured: np.ndarray) -> float:
+    """Signed lag (samples) of the max cross-correlation over 0..49, parabolic sub-sample.
 
-    With `signed` a lead (measured ahead of target) below half a sample is reported negative.
+    A lead (measured ahead of target) below half a sample comes out negative. NaN when the
+    signals are too short or not finite.
     """
     xt = np.asarray(target, dtype=np.float64)
     xm = np.asarray(measured, dtype=np.float64)
@@ -41,22 +40,31 @@ def tracking_delay_ms(
     xt = xt[:n] - np.polyval(coef, ramp)
     xm = xm[:n] - np.polyval(coef, ramp)
     lags = np.arange(-1, MAX_LAG + 2)
-    # covariance over the same target window for every lag (ours): no edge bias between lags
+    # covariance over the same target window for every lag (ours): no edge bias between lags.
+    # seg has zero mean, so seg·(other − mean(other)) = seg·other: one matrix-vector product
+    # over the windows of every lag instead of one dot product per lag.
     m = n - (MAX_LAG + 2)
-    win = np.full(m, 1.0 / m)
     seg = xt[1 : 1 + m]
-    seg = (seg - np.dot(win, seg)) * win  # weighted covariance, not raw products
-    corr = np.empty(lags.size)
-    for i, lag in enumerate(lags):
-        other = xm[1 + lag : 1 + lag + m]
-        corr[i] = np.dot(seg, other - np.dot(win, other))
+    seg = (seg - seg.mean()) / m
+    windows = np.lib.stride_tricks.sliding_window_view(xm, m)[: lags.size]
+    corr = windows @ seg
     inside = slice(1, MAX_LAG + 2)  # lags 0..49
     i_best = 1 + int(np.argmax(corr[inside]))
     c_m, c_0, c_p = corr[i_best - 1], corr[i_best], corr[i_best + 1]
     den = c_m - 2.0 * c_0 + c_p
     frac = 0.5 * (c_m - c_p) / den if den < 0.0 else 0.0
     frac = float(np.clip(frac, -0.5, 0.5))
-    lag = float(lags[i_best]) + frac
+    return float(lags[i_best]) + frac
+
+
+def tracking_delay_ms(
+    target: np.ndarray, measured: np.ndarray, dt: float, signed: bool = False
+) -> float:
+    """J1 (ms): lag of the max cross-correlation over 0..49 samples, parabolic sub-sample.
+
+    With `signed` a lead (measured ahead of target) below half a sample is reported negative.
+    """
+    lag = tracking_lag_samples(target, measured)
     return (lag if signed else max(lag, 0.0)) * dt * 1e3
 
 
@@ -66,11 +74,12 @@ def tracking_criteria(
     """J1_ms, J2_pct, J3_pct and, with a reference interface history, J4_pct and J5_pct."""
     xt = np.asarray(target, dtype=np.float64)
     xm = np.asarray(measured, dtype=np.float64)
+    lag = tracking_lag_samples(xt, xm)
     e = xm - xt
     peak_t = float(np.max(np.abs(xt))) if xt.size else math.nan
     out = {
-        "J1_ms": tracking_delay_ms(xt, xm, dt),
-        "J1_signed_ms": tracking_delay_ms(xt, xm, dt, signed=True),
+        "J1_ms": max(lag, 0.0) * dt * 1e3,
+        "J1_signed_ms": lag * dt * 1e3,
         "J2_pct": 100.0 * _rms(e) / _rms(xt) if _rms(xt) > 0 else math.nan,
         "J3_pct": 100.0 * float(np.max(np.abs(e))) / peak_t if peak_t > 0 else math.nan,
     }

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter
-from fastapi.responses import Response
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
 from sqlalchemy import select
 
@@ -72,4 +72,6 @@ def claim(agent_id: DbId, principal: AgentPrincipal, state: State) -> dict[str, 
     job = state.engine.claim(agent_id, principal.user_id)
     if job is None:
         return Response(status_code=204)
-    return job
+    # already JSON-safe (plain floats and strings): skip FastAPI's per-element jsonable_encoder,
+    # which costs more than the claim itself on a record of tens of thousands of samples
+    return JSONResponse(job)

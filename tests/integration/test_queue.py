@@ -280,16 +280,18 @@ def test_cut_off_agent_delivers_if_not_reclaimed(settings: Settings) -> None:
         eng.db.dispose()
 
 
-def test_error_while_advancing_fails_the_study_keeps_the_result(engine: Engine) -> None:
+def test_error_while_advancing_fails_the_study_keeps_the_result(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
     study_id = engine.create_study(_spec(1, 3))
     agent = engine.register_agent("rig", "numerical", {}, None)
     job = engine.claim(agent)
     assert job is not None
 
-    def corrupted(sha256: str) -> bytes:
-        return b"not the blob"
+    def broken(*args: Any, **kwargs: Any) -> Any:
+        raise ValueError("scoring failed")
 
-    engine.blobs.get = corrupted  # type: ignore[method-assign]
+    monkeypatch.setattr("server.engine.score_generation", broken)
     out = _upload(engine, job)
     assert out["status"] == "done"
     study = _study(engine, study_id)

@@ -1,0 +1,437 @@
+"""Orchestration overhead per test (claim → upload → objective → tell), next to Optuna's ask/tell.
+
+Run `python -m bench.overhead [--quick] [--backends sqlite,postgresql]` from the repository root.
+Per backend, one real server process (`python -m rtho.cli serve`, RTHO_RATE_LIMIT_PER_MIN=0);
+per agent count N (1 and 8) a fresh two-story numerical PSO study with a wide swarm (100
+particles × 1 record, `stall_iterations` 0, far more tests than a run can do) that N agent
+clients (a warmed pool of processes, one agent token each, the typed `server.client.RthoClient`)
+drive for `--seconds` (10; quick 5): claim, then upload a small precomputed result (a distinct
+0.5-s, 6-channel NPZ per test, built outside the timed calls), so the server does all its real
+work (lease, checksum, blob store, metrics from the channels, scoring and `tell` at the end of
+each generation) but no simulation runs. The study is stopped before the next run. Per test:
+the claim and upload round trips (median and p95, ms); throughput: tests done / wall time from
+the start to the last accepted upload (generation barriers included: while a generation's last
+results are awaited, the agents poll every 5 ms).
+
+Optuna, in the same run: `study.ask()` → `suggest_float` → `study.tell()` on its RDB storage
+(SQLite file; PostgreSQL schema `optuna_bench` of the database `rtho_bench`), RandomSampler so
+that storage round trips, not the sampler's model, are measured, with 1 and 8 worker processes.
+Writes `bench/results/overhead.json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import statistics
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import (
+    PG_BENCH_DB,
+    Row,
+    ServerProcess,
+    create_tokens,
+    percentile,
+    postgres_bench_url,
+    prepare_backend,
+    report,
+)
+
+TARGET_MEDIAN_MS_1 = 5.0  # the brief: < 5 ms median per test with one agent
+TARGET_TPS_8_PG = 300.0  # the brief: ≥ 300 tests/s with 8 agents on PostgreSQL
+SWARM = 100
+RATE_HZ = 1024
+N_SAMPLES = 512  # 0.5 s of channels: small, so only orchestration is measured
+
+
+def small_channels(i: int) -> bytes:
+    """A distinct small channels file (NPZ) per index; its peaks vary with i."""
+    from rtho.channels import Channels
+
+    t = np.arange(N_SAMPLES) / RATE_HZ
+    amp = 1.0 + (i % 997) / 997.0
+    ch = Channels(dt=1.0 / RATE_HZ)
+    ch.add("t", t, "s")
+    ch.add("ground_acc", np.sin(2 * np.pi * 2.0 * t), "m/s²")
+    for k, dof in enumerate(("base", "floor1", "floor2")):
+        ch.add(f"acc_{dof}", amp * (1 + k) * np.sin(2 * np.pi * 1.5 * t), "m/s²")
+    ch.add("disp_base", 0.001 * amp * np.sin(2 * np.pi * 1.5 * t), "m")
+    ch.add("disp_floor1", 0.0012 * amp * np.sin(2 * np.pi * 1.5 * t), "m")
+    return ch.to_npz_bytes()
+
+
+def study_spec(n_tests: int) -> dict[str, Any]:
+    """A numerical two-story PSO study of about n_tests tests (100 per generation)."""
+    return {
+        "name": f"bench overhead {n_tests}",
+        "case": "two-story",
+        "mode": "numerical",
+        "records": [{"id": "LA02-standin", "scale": 0.1}],
+        "optimizer": {
+            "name": "pso",
+            "seed": 0,
+            "settings": {
+                "swarm_size": SWARM,
+                "max_iterations": max(1, n_tests // SWARM),
+                "stall_iterations": 0,
+            },
+        },
+    }
+
+
+def _warm(what: str) -> int:
+    """Pool warm-up: import what a worker needs before the clock starts."""
+    if what == "optuna":
+        import optuna  # noqa: F401
+    else:
+        import server.client  # noqa: F401
+        from rtho.channels import Channels  # noqa: F401
+    return os.getpid()
+
+
+def _agent_worker(args: tuple[str, str, str, int, float, int]) -> dict[str, Any]:
+    """One agent client: claim / upload until the study is over or the deadline passes."""
+    import hashlib
+    import json as _json
+
+    from server.client import ApiError, RthoClient
+
+    base_url, token, name, offset, deadline_s, stride = args
+    blobs = [small_channels(offset + stride * j) for j in range(64)]
+    shas = [hashlib.sha256(b).hexdigest() for b in blobs]
+    claim_ms: list[float] = []
+    upload_ms: list[float] = []
+    polls = 0
+    last_done = time.monotonic()
+    deadline = time.monotonic() + deadline_s
+    with RthoClient(base_url, token=token, timeout=30.0) as client:
+        agent_id = client.register_agent(name, "numerical")
+        empty_since: float | None = None
+        n = 0
+        while time.monotonic() < deadline:
+            t0 = time.perf_counter()
+            job = client.claim(agent_id)
+            t1 = time.perf_counter()
+            if job is None:
+                polls += 1
+                if empty_since is None:
+                    empty_since = time.monotonic()
+                elif time.monotonic() - empty_since > 3.0:  # study over (or stalled)
+                    break
+                time.sleep(0.005)
+                continue
+            empty_since = None
+            k = n % len(blobs)
+            # a distinct blob per test: vary it with the test id (cheap: rebuild on wrap)
+            if n and k == 0:
+                blobs = [small_channels(offset + stride * (n + j)) for j in range(64)]
+                shas = [hashlib.sha256(b).hexdigest() for b in blobs]
+            meta = {
+                "lease_token": job.lease_token,
+                "status": "completed",
+                "reason": "completed",
+                "metrics": {},
+                "tracking": {},
+                "timing": {},
+                "safety_events": [],
+                "channels_sha256": shas[k],
+            }
+            t2 = time.perf_counter()
+            try:
+                client._json(
+                    "POST",
+                    f"/api/tests/{job.test_id}/result",
+                    data={"meta": _json.dumps(meta)},
+                    files={"channels": ("channels.npz", blobs[k], "application/octet-stream")},
+                )
+            except ApiError as exc:
+                return {"error": f"upload of test {job.test_id}: {exc}"}
+            t3 = time.perf_counter()
+            claim_ms.append(1e3 * (t1 - t0))
+            upload_ms.append(1e3 * (t3 - t2))
+            last_done = time.monotonic()
+            n += 1
+    return {
+        "claim_ms": claim_ms,
+        "upload_ms": upload_ms,
+        "empty_polls": polls,
+        "last_done_monotonic": last_done,
+    }
+
+
+def _summarise(parts: list[dict[str, Any]], wall: float) -> dict[str, Any]:
+    errors = [p["error"] for p in parts if "error" in p]
+    claim = [x for p in parts for x in p.get("claim_ms", [])]
+    upload = [x for p in parts for x in p.get("upload_ms", [])]
+    pairs = ((p.get("claim_ms", []), p.get("upload_ms", [])) for p in parts)
+    total = [c + u for cl, up in pairs for c, u in zip(cl, up, strict=True)]
+    return {
+        "tests": len(total),
+        "wall_s": wall,
+        "tests_per_s": len(total) / max(1e-9, wall),  # start to the last accepted upload
+        "median_ms": statistics.median(total) if total else float("nan"),
+        "p95_ms": percentile(total, 95),
+        "claim_median_ms": statistics.median(claim) if claim else float("nan"),
+        "claim_p95_ms": percentile(claim, 95),
+        "upload_median_ms": statistics.median(upload) if upload else float("nan"),
+        "upload_p95_ms": percentile(upload, 95),
+        "upload_max_ms": max(upload) if upload else float("nan"),
+        "claim_max_ms": max(claim) if claim else float("nan"),
+        "empty_polls": sum(p.get("empty_polls", 0) for p in parts),
+        "errors": errors,
+    }
+
+
+def run_rtho(
+    backend: str, agent_counts: Sequence[int], root: Path, seconds: float, pool: Any
+) -> list[dict[str, Any]]:
+    """One server per backend; per agent count a fresh study driven for `seconds`."""
+    from server.client import RthoClient
+
+    data_dir = root / backend
+    url = prepare_backend(backend, data_dir)
+    n_max = max(agent_counts)
+    names = [("bench-operator", "operator")] + [(f"ovh-agent-{i}", "agent") for i in range(n_max)]
+    op_token, *agent_tokens = create_tokens(url, names)
+    server = ServerProcess(url, data_dir / "server").start()
+    out: list[dict[str, Any]] = []
+    try:
+        with RthoClient(server.base_url, token=op_token, timeout=30.0) as op:
+            for n in agent_counts:
+                study = op.create_study(study_spec(20_000))
+                sid = int(study["id"])
+                t0 = time.monotonic()
+                jobs = [
+                    (server.base_url, tok, f"ovh-{n}-{i}", 10_000 * i + 1_000_000 * n, seconds, 1)
+                    for i, tok in enumerate(agent_tokens[:n])
+                ]
+                parts = pool.map_async(_agent_worker, jobs, chunksize=1).get(timeout=seconds + 90.0)
+                ends = [p["last_done_monotonic"] for p in parts if "last_done_monotonic" in p]
+                wall = (max(ends) if ends else time.monotonic()) - t0
+                final = op.get_study(sid)
+                if final["status"] in ("running", "pausing", "paused"):
+                    op.stop(sid)  # the next run gets a queue of its own
+                out.append(
+                    {
+                        "backend": backend,
+                        "agents": n,
+                        "study_status": final["status"],
+                        "generation": final.get("generation"),
+                        **_summarise(parts, wall),
+                    }
+                )
+    except Exception as exc:
+        # keep the evidence: the server log holds the traceback of a 500
+        log = server.tail(4000)
+        raise RuntimeError(
+            f"{type(exc).__name__}: {exc}\n--- server log (tail) ---\n{log}"
+        ) from exc
+    finally:
+        server.stop()
+    return out
+
+
+# ----------------------------------------------------------------------------- Optuna
+def _optuna_storage(backend: str, root: Path) -> tuple[str, dict[str, Any]]:
+    if backend == "sqlite":
+        return f"sqlite:///{(root / 'optuna.db').resolve()}", {}
+    import psycopg
+    from sqlalchemy.engine import make_url
+
+    url = make_url(postgres_bench_url())  # also recreates rtho_bench's public schema
+    with psycopg.connect(
+        host=url.host, port=url.port or 5432, user=url.username, dbname=PG_BENCH_DB, autocommit=True
+    ) as c:
+        c.execute("DROP SCHEMA IF EXISTS optuna_bench CASCADE")
+        c.execute("CREATE SCHEMA optuna_bench")
+    return url.render_as_string(hide_password=False), {
+        "connect_args": {"options": "-csearch_path=optuna_bench"}
+    }
+
+
+def _optuna_worker(args: tuple[str, dict[str, Any], str, int, float]) -> dict[str, Any]:
+    import optuna
+
+    url, engine_kwargs, name, n, deadline_s = args
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = optuna.storages.RDBStorage(url, engine_kwargs=engine_kwargs)
+    study = optuna.load_study(
+        study_name=name, storage=storage, sampler=optuna.samplers.RandomSampler(seed=os.getpid())
+    )
+    out: list[float] = []
+    deadline = time.monotonic() + deadline_s
+    for _ in range(n):
+        if time.monotonic() > deadline:
+            break
+        t0 = time.perf_counter()
+        trial = study.ask()
+        x = trial.suggest_float("cb", 4.55, 201.73)
+        study.tell(trial, (x - 80.0) ** 2)
+        out.append(1e3 * (time.perf_counter() - t0))
+    return {"ms": out, "last_done_monotonic": time.monotonic()}
+
+
+def run_optuna(
+    backend: str, n_workers: int, root: Path, seconds: float, pool: Any
+) -> dict[str, Any]:
+    """Optuna ask/tell per trial (ms) and trials/s on its RDB storage, for `seconds`."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    where = root / f"optuna-{backend}-{n_workers}"
+    where.mkdir(parents=True, exist_ok=True)
+    url, kw = _optuna_storage(backend, where)
+    name = f"bench-{backend}-{n_workers}"
+    storage = optuna.storages.RDBStorage(url, engine_kwargs=kw)
+    optuna.create_study(study_name=name, storage=storage, direction="minimize")
+    storage.engine.dispose()
+    t0 = time.monotonic()
+    jobs = [(url, kw, name, 1_000_000, seconds)] * n_workers
+    parts = pool.map_async(_optuna_worker, jobs, chunksize=1).get(timeout=seconds + 90.0)
+    wall = max(p["last_done_monotonic"] for p in parts) - t0
+    times = [x for p in parts for x in p["ms"]]
+    return {
+        "backend": backend,
+        "workers": n_workers,
+        "trials": len(times),
+        "wall_s": wall,
+        "trials_per_s": len(times) / wall if wall > 0 else float("nan"),
+        "median_ms": statistics.median(times) if times else float("nan"),
+        "p95_ms": percentile(times, 95),
+        "sampler": "RandomSampler",
+        "optuna_version": optuna.__version__,
+    }
+
+
+def _rtho_rows(r: dict[str, Any]) -> list[Row]:
+    backend, n = r["backend"], r["agents"]
+    note = f"{r['tests']} tests"
+    if r["errors"]:
+        note += f"; errors: {r['errors'][0][:120]}"
+    is_target = n == 8 and backend == "postgresql"
+    return [
+        Row(
+            f"RTHO {backend}, {n} agent(s): median ms/test (claim + upload)",
+            r["median_ms"],
+            "ms",
+            TARGET_MEDIAN_MS_1 if n == 1 else None,
+            "lower" if n == 1 else "",
+            "{:.2f}",
+            note + f"; claim {r['claim_median_ms']:.1f} / upload {r['upload_median_ms']:.1f} ms",
+        ),
+        Row(
+            f"RTHO {backend}, {n} agent(s): p95 ms/test",
+            r["p95_ms"],
+            "ms",
+            fmt="{:.2f}",
+            note=f"slowest single upload {r['upload_max_ms']:.0f} ms",
+        ),
+        Row(
+            f"RTHO {backend}, {n} agent(s): tests/s",
+            r["tests_per_s"],
+            "1/s",
+            TARGET_TPS_8_PG if is_target else None,
+            "higher" if is_target else "",
+            "{:.1f}",
+        ),
+    ]
+
+
+def _optuna_rows(o: dict[str, Any]) -> list[Row]:
+    backend, n = o["backend"], o["workers"]
+    return [
+        Row(
+            f"Optuna {backend}, {n} worker(s): median ms/trial (ask + tell)",
+            o["median_ms"],
+            "ms",
+            fmt="{:.2f}",
+            note=f"{o['trials']} trials, p95 {o['p95_ms']:.1f} ms",
+        ),
+        Row(f"Optuna {backend}, {n} worker(s): trials/s", o["trials_per_s"], "1/s", fmt="{:.1f}"),
+    ]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the benchmark, print the table, write the JSON."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="shorter runs (5 s each)")
+    parser.add_argument("--backends", default="sqlite,postgresql")
+    parser.add_argument("--agents", default="1,8")
+    parser.add_argument("--no-optuna", action="store_true")
+    parser.add_argument(
+        "--seconds", type=float, default=None, help="length of each run, s (default 10, quick 5)"
+    )
+    args = parser.parse_args(argv)
+    seconds = args.seconds or (5.0 if args.quick else 10.0)
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    agent_counts = [int(a) for a in args.agents.split(",") if a.strip()]
+    results: list[dict[str, Any]] = []
+    optuna_results: list[dict[str, Any]] = []
+    rows: list[Row] = []
+    try:
+        import optuna  # noqa: F401
+
+        have_optuna = not args.no_optuna
+    except ImportError:
+        have_optuna = False
+        rows.append(Row("Optuna", None, note="optuna not installed (pip install optuna)"))
+    ctx = mp.get_context("spawn")
+    n_pool = max(agent_counts)
+    with (
+        tempfile.TemporaryDirectory(prefix="rtho-bench-overhead-") as tmp,
+        ctx.Pool(n_pool) as pool,
+    ):
+        root = Path(tmp)
+        # warm the workers (imports) before any clock starts
+        pool.map(_warm, ["rtho"] * n_pool, chunksize=1)
+        if have_optuna:
+            pool.map(_warm, ["optuna"] * n_pool, chunksize=1)
+        for backend in backends:
+            try:
+                runs = run_rtho(backend, agent_counts, root, seconds, pool)
+            except Exception as exc:
+                results.append({"backend": backend, "error": str(exc)})
+                first = str(exc).splitlines()[0] if str(exc) else repr(exc)
+                rows.append(Row(f"RTHO {backend}", None, note=first[:200]))
+                print(f"RTHO {backend} failed:\n{str(exc)[-3000:]}", flush=True)
+                continue
+            for r in runs:
+                results.append(r)
+                rows.extend(_rtho_rows(r))
+        if have_optuna:
+            for backend in backends:
+                for n in agent_counts:
+                    try:
+                        o = run_optuna(backend, n, root, seconds, pool)
+                    except Exception as exc:
+                        optuna_results.append(
+                            {"backend": backend, "workers": n, "error": repr(exc)}
+                        )
+                        rows.append(Row(f"Optuna {backend}, {n}", None, note=repr(exc)[:200]))
+                        continue
+                    optuna_results.append(o)
+                    rows.extend(_optuna_rows(o))
+    report(
+        "overhead",
+        "Orchestration overhead per test (claim → upload → objective → tell)",
+        rows,
+        {
+            "seconds_per_run": seconds,
+            "swarm": SWARM,
+            "n_samples": N_SAMPLES,
+            "rtho": results,
+            "optuna": optuna_results,
+        },
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

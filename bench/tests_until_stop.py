@@ -1,0 +1,628 @@
+"""Tests spent until each optimizer stops by its own rule, and whether its answer is within 1 %.
+
+Run `python -m bench.tests_until_stop [--quick]` from the repository root. For case 1
+(two-story, LA02 stand-in at 10 %) and case 2 (five-story-mr, LA02 stand-in at 20 %), every
+method runs a whole study through `rtho.campaign.run_campaign` once per seed until its own stop
+rule fires; the count of tests it spent and its best design are recorded. The optimum is the best
+feasible point of a dense grid of the same objective (400 values of c_b for case 1, 60 x 60 of
+(eta, omega_f) for case 2); an answer is "within 1 %" when it is feasible and its objective is at
+most 1 % above the grid optimum.
+
+Methods (settings are in `METHODS` / `BO_SETTINGS` and written to the JSON):
+
+- `pso`: the seed study's PSO (5 particles, w = 1, c1 = c2 = 2, at most 50 iterations) with its
+  documented stall rule (`rtho.optimizers.pso`: best improved by < 0.1 % for 10 iterations);
+- `spso2011`: the same swarm and stall rule with the SPSO-2011 constants;
+- `bo`: GP Bayesian optimisation (`rtho.optimizers.bo`) with the settings in `BO_SETTINGS`;
+- `bo_seeded`: the same, with `initial_points` = the numerical (OPT-SIM) optimum of the grid.
+
+Evaluation (`--mode`): "numerical" runs the OPT-SIM models (case 1: `rtho.numerical`, the exact
+linear model; case 2: `rtho.rths.loop.run_test` in numerical mode, the ideal transfer system with
+the MR damper); "rths" runs simulated RTHS tests through `run_test` (sensor noise from the
+per-test seed), in which case the grid optimum is also made of RTHS tests; "auto" picks rths when
+`rtho.rths.loop.run_test` exists. The default is numerical: a simulated RTHS test costs about
+0.5 s (case 1) and 1 s (case 2) against 0.05 s and 0.25 s numerically, and the PSO methods spend
+60-150 tests per seed, so 20 seeds of PSO in rths mode take far more than the 4-minute budget
+(measured; `--mode rths --methods bo,bo_seeded` is the affordable RTHS run). Processed records are cached, and in
+numerical mode identical designs are evaluated once (the model is deterministic, so a repeat
+would give the same numbers); a cached evaluation still counts as a test. The grid optimum is
+stored in `bench/results/reference_optimum_<case>_<mode>.json` under a fingerprint of the study and of the
+model sources, so it is recomputed only when the model changes (`--refresh-reference` forces it).
+
+Writes `bench/results/tests_until_stop.json` and prints a markdown table: median tests and their
+spread (min / IQR / max) over the seeds, and how many seeds ended within 1 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtho.campaign import TestTask, run_campaign
+from rtho.catalog import load_record
+from rtho.ground_motions import GroundMotion, process
+from rtho.objectives import score_candidate, test_metrics
+from rtho.optimizers.base import Evaluation, better
+from rtho.spec import CASES, StudySpec
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS = Path(__file__).resolve().parent / "results"
+RATE_HZ = 1024  # seed study loop rate (spec default)
+WITHIN = 0.01  # "within 1 % of the optimum" (the brief's criterion)
+#: grid per case: `points` evenly spaced values per variable (bounds included), then a `refine` x
+#: `refine` grid spanning +-1 coarse step around the best coarse point (0: no refinement). Case 1
+#: is the brief's 400 values; case 2 is 20 x 20 refined by 9 x 9 (481 tests, a local spacing of a
+#: quarter coarse step, finer than 60 x 60 near the optimum; ours, for the time budget). Use
+#: `--case2-grid 60 --case2-refine 0` for the brief's plain 60 x 60 grid.
+GRID: dict[str, dict[str, int]] = {
+    "two-story": {"points": 400, "refine": 0},
+    "five-story-mr": {"points": 20, "refine": 9},
+}
+#: targets (median tests until stop; seeded BO in brackets) from the brief; never loosened
+TARGETS = {
+    "two-story": {"bo": 8, "bo_seeded": 5},
+    "five-story-mr": {"bo": 20, "bo_seeded": 12},
+}
+TARGET_WITHIN = 19  # of 20 seeds
+
+#: BO settings per case (ours, tuned for this bench; every value explicit so that a change of the
+#: optimizer's defaults does not change the bench). Case 1: EI below 0.3 % of the best objective
+#: once (patience 1) is enough for the 1 % target on its flat optimum. Case 2: its optimum is a
+#: narrow, rugged valley in (eta, omega_f); the looser case-1 rule stopped 1-37 % above it in
+#: tuning, so the tolerance is 0.1 % with patience 2 (more tests, more seeds within 1 %).
+BO_SETTINGS: dict[str, dict[str, Any]] = {
+    "two-story": {
+        "n_initial": 4,
+        "ei_tolerance": 3e-3,
+        "patience": 1,
+        "x_tolerance": 1e-3,
+        "max_evaluations": 40,
+    },
+    "five-story-mr": {
+        "n_initial": 6,
+        "ei_tolerance": 1e-3,
+        "patience": 2,
+        "x_tolerance": 1e-3,
+        "max_evaluations": 40,
+    },
+}
+#: seeded BO (overrides on top of BO_SETTINGS; initial_points is added per run): the OPT-SIM
+#: optimum is the one initial point, and a proposal within 3 % of the range of a tested design
+#: ends the study (re-testing so close adds nothing but noise in RTHS; ours)
+BO_SEEDED_SETTINGS: dict[str, dict[str, Any]] = {
+    "two-story": {"n_initial": 1, "ei_tolerance": 3e-3, "patience": 1, "x_tolerance": 0.03},
+    "five-story-mr": {"n_initial": 1, "ei_tolerance": 3e-3, "patience": 1, "x_tolerance": 0.03},
+}
+METHODS = ("pso", "spso2011", "bo", "bo_seeded")
+
+#: model sources whose text goes into the reference fingerprint
+MODEL_SOURCES = (
+    "rtho/numerical.py",
+    "rtho/structures.py",
+    "rtho/lti.py",
+    "rtho/objectives.py",
+    "rtho/ground_motions.py",
+    "rtho/catalog.py",
+    "rtho/mr_damper.py",
+    "rtho/control_laws.py",
+    "rtho/rths/loop.py",
+    "rtho/rths/plants.py",
+    "rtho/rths/rigs.py",
+    "rtho/rths/stability.py",
+    "rtho/rths/compensation.py",
+    "rtho/rths/identification.py",
+)
+
+
+def rths_available() -> bool:
+    """Does `rtho.rths.loop.run_test` exist (the simulated RTHS test)?"""
+    try:
+        from rtho.rths.loop import run_test  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def base_spec(
+    case: str,
+    mode: str,
+    optimizer: str = "grid",
+    seed: int = 0,
+    settings: dict[str, Any] | None = None,
+) -> StudySpec:
+    """The bench's study of a case: the case's default record and scale, drift limit, bounds."""
+    return StudySpec.model_validate(
+        {
+            "name": f"bench {case} {optimizer} seed {seed}",
+            "case": case,
+            "mode": mode,
+            "rate_hz": RATE_HZ,
+            "optimizer": {"name": optimizer, "seed": seed, "settings": settings or {}},
+        }
+    )
+
+
+class Evaluator:
+    """`evaluate(TestTask) -> metrics` for a case and mode, with record and numerical caches."""
+
+    def __init__(self, case: str, mode: str) -> None:
+        self.case = case
+        self.mode = mode
+        self.records: dict[str, GroundMotion] = {}
+        self.processed: dict[tuple[str, float], np.ndarray] = {}
+        self.cache: dict[tuple[Any, ...], dict[str, Any]] = {}
+        self.n_runs = 0  # tests actually simulated (cache misses)
+
+    def _record(self, record_id: str) -> GroundMotion:
+        if record_id not in self.records:
+            self.records[record_id] = load_record(record_id)
+        return self.records[record_id]
+
+    def _key(self, task: TestTask) -> tuple[Any, ...]:
+        return (task.record_id, task.scale, *sorted(task.params.items()))
+
+    def __call__(self, task: TestTask) -> dict[str, Any]:
+        if self.mode == "numerical":
+            key = self._key(task)
+            if key not in self.cache:
+                self.cache[key] = self._run(task)
+            return self.cache[key]
+        return self._run(task)
+
+    def _run(self, task: TestTask) -> dict[str, Any]:
+        self.n_runs += 1
+        if self.case == "two-story" and self.mode == "numerical":
+            from rtho.numerical import simulate_linear_case
+            from rtho.structures import two_story
+
+            pkey = (task.record_id, task.scale)
+            if pkey not in self.processed:
+                self.processed[pkey] = process(self._record(task.record_id), task.scale, RATE_HZ)
+            ch = simulate_linear_case(two_story(task.params["cb"]), self.processed[pkey], RATE_HZ)
+            m = test_metrics(ch)
+            return {"peak_abs_acc": m["peak_abs_acc"], "peak_drift": m["peak_drift"]}
+        from rtho.rths.loop import TestRequest, run_test
+
+        result = run_test(
+            TestRequest(
+                case=self.case,
+                mode=self.mode,
+                params=dict(task.params),
+                record=self._record(task.record_id),
+                scale=task.scale,
+                rate_hz=RATE_HZ,
+                seed=task.seed,
+            )
+        )
+        m = result.metrics or {}
+        if result.status != "completed":
+            return {"peak_abs_acc": math.nan, "peak_drift": math.nan, "status": result.status}
+        return {"peak_abs_acc": float(m["peak_abs_acc"]), "peak_drift": float(m["peak_drift"])}
+
+
+# --- per-process state (set before the worker pool forks) ---------------------------------------
+
+_EVALUATORS: dict[str, Evaluator] = {}
+_OPTIMA: dict[str, dict[str, Any]] = {}
+
+
+def _evaluator(case: str, mode: str) -> Evaluator:
+    if case not in _EVALUATORS:
+        _EVALUATORS[case] = Evaluator(case, mode)
+    return _EVALUATORS[case]
+
+
+# --- the dense-grid optimum ---------------------------------------------------------------------
+
+
+def _case_bounds(case: str) -> dict[str, tuple[float, float]]:
+    return {k: (v.lower, v.upper) for k, v in CASES[case].variables.items()}
+
+
+def _product(axes: dict[str, list[float]]) -> list[dict[str, float]]:
+    designs: list[dict[str, float]] = [{}]
+    for name, values in axes.items():
+        designs = [{**d, name: float(v)} for d in designs for v in values]
+    return designs
+
+
+def grid_designs(case: str) -> list[dict[str, float]]:
+    """The coarse grid of a case: GRID[case]["points"] values per variable, bounds included."""
+    n = GRID[case]["points"]
+    return _product(
+        {k: np.linspace(lo, hi, n).tolist() for k, (lo, hi) in _case_bounds(case).items()}
+    )
+
+
+def refine_designs(
+    case: str, centre: dict[str, float], span_steps: float = 1.0
+) -> list[dict[str, float]]:
+    """A GRID[case]["refine"]^d grid spanning +-`span_steps` coarse steps around `centre`."""
+    n, r = GRID[case]["points"], GRID[case]["refine"]
+    axes = {}
+    for k, (lo, hi) in _case_bounds(case).items():
+        half = span_steps * (hi - lo) / (n - 1)
+        axes[k] = np.linspace(max(lo, centre[k] - half), min(hi, centre[k] + half), r).tolist()
+    return _product(axes)
+
+
+def on_window_edge(case: str, best: dict[str, float], window: list[dict[str, float]]) -> bool:
+    """Is `best` on the edge of a refinement window (and not on a bound of the case)?"""
+    for k, (lo, hi) in _case_bounds(case).items():
+        values = [d[k] for d in window]
+        w_lo, w_hi = min(values), max(values)
+        if (best[k] == w_lo and w_lo > lo) or (best[k] == w_hi and w_hi < hi):
+            return True
+    return False
+
+
+#: refinement (ours): re-centre the window on the best point while it sits on the window's
+#: edge (a narrow valley runs on), at most this many times, then one zoom at half the span
+MAX_RECENTRES = 4
+
+
+def _grid_chunk(args: tuple[str, str, list[dict[str, float]], int]) -> list[dict[str, Any]]:
+    case, mode, designs, offset = args
+    spec = base_spec(case, mode)
+    ev = _evaluator(case, mode)
+    assert spec.records is not None
+    ref = spec.records[0]
+    out = []
+    for i, params in enumerate(designs):
+        task = TestTask(0, offset + i, 0, params, ref.id, float(ref.scale), seed=offset + i)
+        out.append(ev(task))
+    return out
+
+
+def fingerprint(case: str, mode: str) -> str:
+    """Hash of the study, the grid and the model sources: the reference is valid while it holds."""
+    spec = base_spec(case, mode)
+    h = hashlib.sha256()
+    h.update(
+        json.dumps(
+            {
+                "case": case,
+                "mode": mode,
+                "rate": RATE_HZ,
+                "grid": GRID[case],
+                "recentres": MAX_RECENTRES,
+                "records": [r.model_dump() for r in spec.records or []],
+                "limit": spec.constraint.limit_m if spec.constraint else None,
+            },
+            sort_keys=True,
+        ).encode()
+    )
+    for rel in MODEL_SOURCES:
+        p = REPO / rel
+        h.update(rel.encode())
+        h.update(p.read_bytes() if p.is_file() else b"<missing>")
+    return h.hexdigest()
+
+
+def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[str, Any]:
+    """The best feasible design of the dense grid (cached on disk under its fingerprint)."""
+    # one file per case and mode, so concurrent runs of other cases do not overwrite it
+    path = RESULTS / f"reference_optimum_{case}_{mode}.json"
+    store: dict[str, Any] = json.loads(path.read_text()) if path.is_file() else {}
+    fp = fingerprint(case, mode)
+    designs = grid_designs(case)
+    ev = _evaluator(case, mode)
+    spec = base_spec(case, mode)
+    assert spec.records is not None and spec.constraint is not None
+    ref_rec = spec.records[0]
+    entry = store.get(fp)
+    if entry is not None and not refresh:
+        # refill the numerical cache so that repeats of grid designs are not re-simulated
+        if mode == "numerical":
+            for params, metrics in zip(entry["designs"], entry["metrics"], strict=True):
+                task = TestTask(0, 0, 0, params, ref_rec.id, float(ref_rec.scale), 0)
+                ev.cache[ev._key(task)] = {
+                    k: (math.nan if v is None else v) for k, v in metrics.items()
+                }
+        return entry
+    started = time.perf_counter()
+    n_jobs = getattr(pool, "_processes", 1) or 1
+
+    def evaluate_all(points: list[dict[str, float]], offset: int) -> list[dict[str, Any]]:
+        size = max(1, math.ceil(len(points) / (4 * n_jobs)))
+        chunks = [
+            (case, mode, points[i : i + size], offset + i) for i in range(0, len(points), size)
+        ]
+        return [m for part in pool.map(_grid_chunk, chunks) for m in part]
+
+    def best_of(points: list[dict[str, float]], metrics: list[dict[str, Any]]) -> Evaluation:
+        best: Evaluation | None = None
+        for params, m in zip(points, metrics, strict=True):
+            e = score_candidate(params, [m], spec.constraint.limit_m)  # type: ignore[union-attr]
+            if better(e, best):
+                best = e
+        assert best is not None
+        return best
+
+    metrics = evaluate_all(designs, 0)
+    coarse = best_of(designs, metrics)
+    all_designs, all_metrics = list(designs), list(metrics)
+    best = coarse
+    if GRID[case]["refine"] > 0:
+        span = 1.0
+        for round_ in range(MAX_RECENTRES + 2):
+            window = refine_designs(case, best.params, span)
+            all_metrics += evaluate_all(window, len(all_designs))
+            all_designs += window
+            best = best_of(all_designs, all_metrics)
+            if span < 1.0:
+                break
+            if not on_window_edge(case, best.params, window) or round_ >= MAX_RECENTRES:
+                span = 0.5
+    if mode == "numerical":
+        for params, m in zip(all_designs, all_metrics, strict=True):
+            task = TestTask(0, 0, 0, params, ref_rec.id, float(ref_rec.scale), 0)
+            ev.cache[ev._key(task)] = m
+    entry = {
+        "case": case,
+        "mode": mode,
+        "grid": GRID[case],
+        "n_designs": len(all_designs),
+        "coarse_best_params": coarse.params,
+        "coarse_best_objective": coarse.objective,
+        "best_params": best.params,
+        "best_objective": best.objective,
+        "feasible": best.feasible,
+        "wall_s": round(time.perf_counter() - started, 2),
+        "designs": all_designs,
+        "metrics": [
+            {
+                k: (None if not math.isfinite(float(v)) else float(v))
+                for k, v in m.items()
+                if k in ("peak_abs_acc", "peak_drift")
+            }
+            for m in all_metrics
+        ],
+    }
+    store = {fp: entry}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(store))
+    return entry
+
+
+# --- one method, one seed -----------------------------------------------------------------------
+
+
+def method_settings(case: str, method: str, optimum: dict[str, Any] | None) -> tuple[str, dict]:
+    """Optimizer name and settings of a method for a case."""
+    if method in ("pso", "spso2011"):
+        return method, {}
+    settings = dict(BO_SETTINGS[case])
+    if method == "bo_seeded":
+        assert optimum is not None
+        settings.update(BO_SEEDED_SETTINGS[case])
+        settings["initial_points"] = [dict(optimum["best_params"])]
+    return "bo", settings
+
+
+def run_one(args: tuple[str, str, str, int]) -> dict[str, Any]:
+    """One study: a method under a seed, until its own stop rule."""
+    case, mode, method, seed = args
+    optimum = _OPTIMA[case]
+    name, settings = method_settings(case, method, optimum)
+    spec = base_spec(case, mode, name, seed, settings)
+    started = time.perf_counter()
+    result = run_campaign(spec, _evaluator(case, mode))
+    best = result.best
+    f_star = float(optimum["best_objective"])
+    error = None if best is None else (best.objective - f_star) / abs(f_star)
+    return {
+        "case": case,
+        "method": method,
+        "seed": seed,
+        "n_tests": result.n_tests,
+        "n_generations": result.n_generations,
+        "stop_reason": result.stop_reason,
+        "best_params": None if best is None else best.params,
+        "best_objective": None if best is None else best.objective,
+        "feasible": None if best is None else best.feasible,
+        "error": error,
+        "within": bool(
+            best is not None and best.feasible and error is not None and error <= WITHIN
+        ),
+        "wall_s": round(time.perf_counter() - started, 3),
+    }
+
+
+def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Median, quartiles and range of the tests until stop; count within 1 %."""
+    tests = sorted(r["n_tests"] for r in runs)
+    errors = [r["error"] for r in runs if r["error"] is not None]
+    q = np.percentile(tests, [25, 75]).tolist() if tests else [None, None]
+    return {
+        "n_seeds": len(runs),
+        "tests_median": statistics.median(tests) if tests else None,
+        "tests_q1": q[0],
+        "tests_q3": q[1],
+        "tests_min": tests[0] if tests else None,
+        "tests_max": tests[-1] if tests else None,
+        "within_1pct": sum(r["within"] for r in runs),
+        "within_1pct_best_known": sum(bool(r.get("within_best_known")) for r in runs),
+        "error_median_pct": 100 * statistics.median(errors) if errors else None,
+        "error_max_pct": 100 * max(errors) if errors else None,
+        "stop_reasons": {
+            s: sum(r["stop_reason"] == s for r in runs)
+            for s in sorted({r["stop_reason"] for r in runs})
+        },
+    }
+
+
+def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], mode: str) -> str:
+    """The figure that matters, as a markdown table."""
+    lines = [
+        f"Mode: {mode}. Tests until the method's own stop rule (median, [min, IQR, max]); "
+        "within 1 % of the dense-grid optimum.",
+        "",
+        "| case | method | median tests | min | IQR | max | within 1 % of grid opt. "
+        "| within 1 % of best known | max error % | target |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for case, per_method in summary.items():
+        for method, s in per_method.items():
+            target = TARGETS.get(case, {}).get(method)
+            tgt = (
+                ""
+                if target is None
+                else (
+                    f"≤ {target} tests, ≥ {TARGET_WITHIN}/20: "
+                    + (
+                        "met"
+                        if s["tests_median"] <= target
+                        and s["within_1pct"] >= math.ceil(TARGET_WITHIN * s["n_seeds"] / 20)
+                        else "MISSED"
+                    )
+                )
+            )
+            lines.append(
+                f"| {case} | {method} | {s['tests_median']:g} | {s['tests_min']} | "
+                f"{s['tests_q1']:g}–{s['tests_q3']:g} | {s['tests_max']} | "
+                f"{s['within_1pct']}/{s['n_seeds']} | "
+                f"{s.get('within_1pct_best_known', '—')}/{s['n_seeds']} | "
+                f"{s['error_max_pct']:.2f} | {tgt} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the bench, write the JSON, print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="5 seeds instead of 20 (smoke run)")
+    parser.add_argument("--seeds", type=int, default=None, help="number of seeds (default 20)")
+    parser.add_argument("--seed-offset", type=int, default=0, help="first seed (default 0)")
+    parser.add_argument("--mode", choices=["auto", "numerical", "rths"], default="numerical")
+    parser.add_argument("--cases", default="two-story,five-story-mr")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    parser.add_argument("--refresh-reference", action="store_true")
+    parser.add_argument("--out", type=Path, default=RESULTS / "tests_until_stop.json")
+    parser.add_argument("--case2-grid", type=int, default=GRID["five-story-mr"]["points"])
+    parser.add_argument("--case2-refine", type=int, default=GRID["five-story-mr"]["refine"])
+    parser.add_argument(
+        "--reference-only", action="store_true", help="compute the grid optima and stop"
+    )
+    args = parser.parse_args(argv)
+
+    GRID["five-story-mr"] = {"points": args.case2_grid, "refine": args.case2_refine}
+    n_seeds = args.seeds if args.seeds is not None else (5 if args.quick else 20)
+    mode = args.mode
+    if mode == "auto":
+        mode = "rths" if rths_available() else "numerical"
+    if mode == "rths" and not rths_available():
+        parser.error("--mode rths needs rtho.rths.loop.run_test")
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for c in cases:
+        if c not in CASES:
+            parser.error(f"--cases: unknown case {c!r}")
+    for m in methods:
+        if m not in METHODS:
+            parser.error(f"--methods: unknown method {m!r}")
+    started = time.perf_counter()
+
+    # warm up (numba compilation) before forking, so the workers inherit compiled code
+    for case in cases:
+        if case == "five-story-mr" and not rths_available():
+            raise SystemExit("case five-story-mr needs rtho.rths.loop.run_test (its model)")
+        spec = base_spec(case, mode)
+        assert spec.records is not None
+        ref = spec.records[0]
+        lo = {k: v.lower for k, v in CASES[case].variables.items()}
+        Evaluator(case, mode)(TestTask(0, 0, 0, lo, ref.id, float(ref.scale), 0))
+
+    ctx = mp.get_context("fork")
+    optima: dict[str, Any] = {}
+    with ctx.Pool(args.workers) as pool:
+        for case in cases:
+            optima[case] = reference_optimum(case, mode, pool, args.refresh_reference)
+    _OPTIMA.update(optima)
+    t_ref = time.perf_counter() - started
+    if args.reference_only:
+        for case, opt in optima.items():
+            print(f"{case} ({mode}): optimum {opt['best_params']} -> {opt['best_objective']:.6g}")
+        return 0
+
+    seeds = range(args.seed_offset, args.seed_offset + n_seeds)
+    jobs = [(c, mode, m, s) for c in cases for s in seeds for m in methods]
+    # expensive jobs first (case 2 PSO), so the pool stays busy to the end
+    jobs.sort(key=lambda j: (j[0] != "five-story-mr", j[2] not in ("pso", "spso2011")))
+    with ctx.Pool(args.workers) as pool:
+        runs = pool.map(run_one, jobs, chunksize=1)
+    wall = time.perf_counter() - started
+
+    # the grid's optimum is not the true one: check against the best known value too
+    for case in cases:
+        found = [r["best_objective"] for r in runs if r["case"] == case and r["feasible"]]
+        best_known = min([float(optima[case]["best_objective"]), *found])
+        optima[case] = {**optima[case], "best_known_objective": best_known}
+        for r in runs:
+            if r["case"] == case and r["best_objective"] is not None:
+                r["error_best_known"] = (r["best_objective"] - best_known) / abs(best_known)
+                r["within_best_known"] = bool(r["feasible"] and r["error_best_known"] <= WITHIN)
+    summary: dict[str, dict[str, dict[str, Any]]] = {}
+    for case in cases:
+        summary[case] = {}
+        for m in methods:
+            summary[case][m] = summarise(
+                [r for r in runs if r["case"] == case and r["method"] == m]
+            )
+    out = {
+        "bench": "tests_until_stop",
+        "mode": mode,
+        "mode_note": (
+            "simulated RTHS tests (rtho.rths.loop.run_test, mode rths)"
+            if mode == "rths"
+            else "numerical models (case 1: rtho.numerical; case 2: run_test numerical)"
+        ),
+        "n_seeds": n_seeds,
+        "workers": args.workers,
+        "rate_hz": RATE_HZ,
+        "within": WITHIN,
+        "targets": TARGETS,
+        "settings": {
+            case: {
+                m: {
+                    "optimizer": method_settings(case, m, optima[case])[0],
+                    "settings": method_settings(case, m, optima[case])[1],
+                }
+                for m in methods
+            }
+            for case in cases
+        },
+        "optimum": {
+            c: {k: v for k, v in optima[c].items() if k not in ("metrics", "designs")}
+            for c in cases
+        },
+        "summary": summary,
+        "runs": runs,
+        "wall_s": {"reference": round(t_ref, 2), "total": round(wall, 2)},
+        "python": sys.version.split()[0],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=2))
+    print(markdown_table(summary, mode))
+    print(
+        f"\nwall time {wall:.1f} s (reference {t_ref:.1f} s), {args.workers} workers; "
+        f"wrote {args.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

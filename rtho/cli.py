@@ -33,6 +33,10 @@ LAZY_COMMANDS: dict[str, tuple[str, str]] = {
     "optimize": ("rtho.commands:optimize", "Run a whole study in-process (OPT-SIM)."),
     "identify": ("rtho.commands:identify", "Identify a rig's plant from a white-noise test."),
     "records": ("rtho.commands:records", "List the ground-motion records in the catalog."),
+    "screen": (
+        "rtho.commands:screen",
+        "Screen a record suite for governing records, optimize, verify.",
+    ),
     "report": ("rtho.report:report", "Write an HTML report comparing two studies (seed Table 2)."),
 }
 

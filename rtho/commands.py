@@ -228,6 +228,36 @@ def simulate(
         sys.exit(2)
 
 
+def _evaluator(spec: StudySpec) -> Any:
+    """In-process test runner for a spec: one `run_test` per task, records loaded once."""
+    from rtho.catalog import load_record
+    from rtho.rths.loop import TestRequest, run_test
+
+    cache: dict[str, Any] = {}
+
+    def evaluate(task: Any) -> dict[str, Any]:
+        if task.record_id not in cache:
+            cache[task.record_id] = load_record(task.record_id)
+        req = TestRequest(
+            case=spec.case,
+            mode="numerical" if spec.mode == "numerical" else "rths",
+            params=task.params,
+            record=cache[task.record_id],
+            scale=task.scale,
+            rate_hz=spec.rate_hz,
+            seed=task.seed,
+            options=spec.options.model_dump(),
+        )
+        result = run_test(req)
+        metrics = dict(result.metrics or {})
+        if result.status != "completed":
+            metrics["peak_abs_acc"] = float("nan")
+            metrics["peak_drift"] = float("nan")
+        return metrics
+
+    return evaluate
+
+
 def _spec_from_options(
     spec_path: Path | None,
     case: str | None,
@@ -342,8 +372,6 @@ def optimize(
     model. With --mode rths every test runs on a simulated RTHS rig through the real-time loop.
     """
     from rtho.campaign import run_campaign
-    from rtho.catalog import load_record
-    from rtho.rths.loop import TestRequest, run_test
 
     spec = _spec_from_options(spec_path, case, records, optimizer, seed, mode, settings)
     if seed_from is not None:
@@ -358,28 +386,7 @@ def optimize(
             spec = seeded_spec(spec, source["best_params"])
         except (ValueError, ValidationError) as exc:
             raise click.BadParameter(str(exc), param_hint="--seed-from") from exc
-    cache: dict[str, Any] = {}
-
-    def evaluate(task: Any) -> dict[str, Any]:
-        if task.record_id not in cache:
-            cache[task.record_id] = load_record(task.record_id)
-        req = TestRequest(
-            case=spec.case,
-            mode="numerical" if spec.mode == "numerical" else "rths",
-            params=task.params,
-            record=cache[task.record_id],
-            scale=task.scale,
-            rate_hz=spec.rate_hz,
-            seed=task.seed,
-            options=spec.options.model_dump(),
-        )
-        result = run_test(req)
-        metrics = dict(result.metrics or {})
-        if result.status != "completed":
-            metrics.setdefault("peak_abs_acc", float("nan"))
-            metrics.setdefault("peak_drift", float("nan"))
-        return metrics
-
+    evaluate = _evaluator(spec)
     started = time.perf_counter()
 
     def on_generation(generation: int, best: Any, n_tests: int) -> None:
@@ -476,3 +483,103 @@ def records(as_json: bool) -> None:
         return
     for e in entries:
         click.echo(f"{e['id']:<14} {e.get('name', '')[:60]:<60} {e.get('description', '')[:60]}")
+
+
+@click.command()
+@click.option(
+    "--case",
+    type=click.Choice(sorted(CASES)),
+    default="two-story",
+    show_default=True,
+    help="Case to screen records for.",
+)
+@click.option(
+    "--suite",
+    type=click.Choice(["far-field"]),
+    default="far-field",
+    show_default=True,
+    help="Record suite: the FEMA P695 far-field set (44 records).",
+)
+@click.option(
+    "--scale",
+    type=click.FloatRange(min=0.0, min_open=True, max=100.0),
+    default=None,
+    help="Scale applied to every record (default: the case's, 0.1 for two-story).",
+)
+@click.option(
+    "--k",
+    "k",
+    type=click.IntRange(1, 10),
+    default=2,
+    show_default=True,
+    help="Governing records kept per design of the matrix (worst k).",
+)
+@click.option(
+    "--optimizer",
+    type=click.Choice(["pso", "spso2011", "bo", "cmaes"]),
+    default="bo",
+    show_default=True,
+    help="Optimizer over the governing records.",
+)
+@click.option("--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True)
+@click.option(
+    "--mode",
+    type=click.Choice(["numerical", "rths"]),
+    default="numerical",
+    show_default=True,
+    help="numerical model or simulated RTHS tests.",
+)
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Write the matrix, governing set, optimum and verification as JSON.",
+)
+def screen(
+    case: str,
+    suite: str,
+    scale: float | None,
+    k: int,
+    optimizer: str,
+    seed: int,
+    mode: str,
+    out: Path | None,
+) -> None:
+    """Screen a record suite, optimize over the governing records, verify on the whole suite.
+
+    The seed's Section 4.1.2 made automatic: a test matrix of designs across every record picks
+    the worst k records per design; the optimizer runs over their union; the optimum is then run
+    on the whole suite to check that the chosen records governed. Every test is counted.
+    """
+    from rtho.catalog import FAR_FIELD_SET
+    from rtho.screening import run_screened_campaign
+
+    info = CASES[case]
+    factor = info.default_scale if scale is None else scale
+    spec = StudySpec.model_validate(
+        {
+            "name": f"{case} screening over the {suite} set",
+            "case": case,
+            "mode": mode,
+            "records": [{"id": rid, "scale": factor} for rid in FAR_FIELD_SET],
+            "optimizer": {"name": optimizer, "seed": seed},
+        }
+    )
+    result = run_screened_campaign(spec, _evaluator(spec), k=k)
+    text = json.dumps(result, indent=2, default=str)
+    if out is not None:
+        out.write_text(text)
+    n = result["n_tests"]
+    click.echo(f"governing records: {result['screening']['governing']}")
+    click.echo(
+        f"optimum over them: {result['best_params']}; on the whole suite "
+        f"{result['best_peak_abs_acc']:.4f} m/s^2, "
+        f"{'feasible' if result['feasible'] else 'INFEASIBLE'}"
+    )
+    click.echo(
+        f"tests: {n['matrix']} matrix + {n['optimization']} optimization + "
+        f"{n['verification']} verification = {n['total']}"
+    )
+    click.echo(
+        f"verified on all {len(FAR_FIELD_SET)} records: the chosen records "
+        f"{'governed' if result['governed'] else 'did NOT govern'}"
+    )

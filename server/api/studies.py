@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Body, HTTPException
+from fastapi import APIRouter, Body, HTTPException, Query
+from fastapi.responses import HTMLResponse
 from pydantic import BaseModel, ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -230,6 +231,53 @@ def history(study_id: DbId, _: Viewer, state: State) -> list[dict[str, Any]]:
             }
         )
     return out
+
+
+def _report_input(state: Any, study_id: int) -> dict[str, Any]:
+    """A study as `rtho.report.render_report` takes it (name, mode, best, history, n_tests)."""
+    with state.db.read_session() as session:
+        study = _study(session, study_id)
+        name, mode, best = study.name, study.mode, study.best
+        n_tests = _progress(session, study)["done"]
+    if not best:
+        raise HTTPException(409, f"study {study_id} has no scored design yet")
+    generations = history(study_id, None, state)  # type: ignore[arg-type]
+    rows = [
+        [
+            {"params": p, "objective": o, "feasible": bool(f)}
+            for p, o, f in zip(g["positions"], g["objectives"], g["feasible"], strict=True)
+            if o is not None  # failed tests have no measurement to plot
+        ]
+        for g in generations
+    ]
+    return {
+        "name": f"{name} ({mode})",
+        "mode": mode,
+        "best": best,
+        "history": rows,
+        "n_tests": n_tests,
+    }
+
+
+@router.get("/{study_id}/report", response_class=HTMLResponse)
+def report(
+    study_id: DbId,
+    _: Viewer,
+    state: State,
+    reference: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+) -> HTMLResponse:
+    """The study report as one HTML page: seed Table 2 against `reference`, and the figures."""
+    from rtho.report import render_report
+
+    primary = _report_input(state, study_id)
+    other = _report_input(state, reference) if reference is not None else None
+    try:
+        page = render_report(primary, other, plotlyjs="none")
+    except ValueError as exc:
+        raise HTTPException(409, f"cannot report study {study_id}: {exc}") from exc
+    # Plotly.js from this server (the lab may have no internet), before the figures
+    script = '<script src="/static/plotly.min.js"></script>'
+    return HTMLResponse(page.replace("<head>", f"<head>{script}", 1))
 
 
 @router.post("/{study_id}/pause")

@@ -77,3 +77,42 @@ def test_seeded_study_starts_at_the_source_optimum(
         )
         assert missing.status_code == 422
         assert "not found" in missing.json()["detail"][0]["msg"]
+
+
+def test_report_page_compares_two_studies(
+    settings: Settings, tokens: dict[str, str], make_channels: Any
+) -> None:
+    with TestClient(create_app(settings)) as tc:
+        admin = RthoClient("http://testserver", tokens["admin"], transport=tc._transport)
+        agent = RthoClient("http://testserver", tokens["agent"], transport=tc._transport)
+        first = admin.create_study(_spec("OPT-SIM twin"))
+        early = tc.get(
+            f"/api/studies/{first['id']}/report",
+            headers={"Authorization": f"Bearer {tokens['viewer']}"},
+        )
+        assert early.status_code == 409  # nothing scored yet
+        a = _run_until_done(admin, agent, first["id"], make_channels)
+        second = admin.create_study(
+            _spec(
+                "RTHO",
+                optimizer={
+                    "name": "pso",
+                    "seed": 9,
+                    "settings": {"swarm_size": 2, "max_iterations": 2},
+                },
+            )
+        )
+        b = _run_until_done(admin, agent, second["id"], make_channels)
+        page = tc.get(
+            f"/api/studies/{second['id']}/report?reference={first['id']}",
+            headers={"Authorization": f"Bearer {tokens['viewer']}"},
+        )
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        html = page.text
+        assert "/static/plotly.min.js" in html
+        diff = (
+            100.0 * (b["best"]["objective"] - a["best"]["objective"]) / abs(a["best"]["objective"])
+        )
+        assert f"{diff:.2f}" in html
+        assert "RTHO (numerical)" in html and "OPT-SIM twin (numerical)" in html
+        assert tc.get(f"/api/studies/{second['id']}/report").status_code == 401

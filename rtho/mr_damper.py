@@ -13,13 +13,18 @@ conversion happens at the boundary of `mr_step`.
 
 Current driver: a first-order lag di/dt = (i_cmd - i)/τ with τ = 15 ms by default (physics
 reference §2.4 recommends 10-20 ms [I]; the value is ours). The lag is integrated exactly
-(exponential decay over the step, i_cmd held).
+(exponential decay over the step, i_cmd held), and snapped onto i_cmd once it is within
+1e-12 A of it (`CURRENT_SNAP_A`, ours: 1e-7 N of force, far below any sensor resolution). The
+snap keeps a decaying current out of denormal floating-point numbers (which made long
+switched-off stretches ~5x slower) and lets the loops cache the current-dependent parameters
+(`params_at`) while the current is constant, so the four exp() calls are skipped.
 
 Integration scheme (ours): the z ODE is stiff near saturation (∂ż/∂z ≈ -2(β+γ)|ẋ-ẏ||z|, up to a
 few thousand s⁻¹). `mr_step` advances z with one linearly implicit (Rosenbrock-)Euler step,
 z⁺ = z + h f(z) / (1 - h ∂f/∂z), which is A-stable for the linearisation, so any substep h used by
-the loops (≤ 1/4096 s) is stable; the force is evaluated at the updated state. Loops call it with
-several substeps per loop step.
+the loops (≤ 1/4096 s) is stable; the force is evaluated at the updated state. Loops take
+several substeps per loop step through `current_step`, `params_at` and `z_step` (the pieces of
+`mr_step`) with the decay and the parameters computed once rather than per substep.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ BETA_MM2 = (0.05, 0.0020, 5.2)  # γ = β
 A_BW = 300.0  # physics reference §2.2 [V]
 I_MAX_A = 2.5  # physics reference §2.2 / quick reference: 0-2.5 A [M]
 TAU_DRIVER_S = 0.015  # ours, inside the 10-20 ms range of physics reference §2.4 [I]
+CURRENT_SNAP_A = 1e-12  # ours: the lag is snapped onto the command within this (numerics only)
 
 N_PARAMS = 14
 
@@ -71,24 +77,38 @@ def mr_force(state: np.ndarray, xdot_m_s: float, params: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
-def mr_step(
-    state: np.ndarray, xdot_m_s: float, i_cmd: float, h: float, params: np.ndarray
-) -> float:
-    """Advance [z, i] by h seconds at piston velocity ẋ (m/s) and current command; return F (N).
+def current_step(i: float, i_cmd: float, decay: float) -> float:
+    """Exact first-order lag over one substep (decay = exp(-h/τ)), snapped onto i_cmd once
+    within CURRENT_SNAP_A of it (keeps the lag out of denormal numbers, enables caching)."""
+    i = i_cmd + (i - i_cmd) * decay
+    if abs(i - i_cmd) < CURRENT_SNAP_A:
+        i = i_cmd
+    return i
 
-    Current: exact first-order lag with i_cmd held. z: one linearly implicit Euler step.
+
+@numba.njit(cache=True)
+def params_at(params: np.ndarray, i: float, bw: np.ndarray) -> None:
+    """bw = [α, c0, c1, β, i, 1/(c0 + c1)] at current i; skipped when bw already holds i.
+
+    A zeroed bw is an empty cache (c1 > 0 for every real current).
     """
-    tau = params[13]
-    state[1] = i_cmd + (state[1] - i_cmd) * math.exp(-h / tau)
-    i = state[1]
-    alpha = _p(params, 0, i)
-    c0 = _p(params, 1, i)
-    c1 = _p(params, 2, i)
-    beta = _p(params, 3, i)
+    if bw[4] == i and bw[2] > 0.0:
+        return
+    for j in range(4):
+        bw[j] = _p(params, j, i)
+    bw[4] = i
+    bw[5] = 1.0 / (bw[1] + bw[2])
+
+
+@numba.njit(cache=True)
+def z_step(z: float, xdot_m_s: float, h: float, bw: np.ndarray, a_bw: float) -> tuple[float, float]:
+    """One linearly implicit Euler step of z (mm) with bw from `params_at`; (z⁺, F in N)."""
+    alpha = bw[0]
+    c0 = bw[1]
+    c1 = bw[2]
+    beta = bw[3]
     gamma = beta
-    a_bw = params[12]
     v = xdot_m_s * 1000.0
-    z = state[0]
     r = (c1 * v - alpha * z) / (c0 + c1)  # ẋ - ẏ (mm/s)
     dr = -alpha / (c0 + c1)
     az = abs(z)
@@ -99,9 +119,27 @@ def mr_step(
     den = 1.0 - h * df
     if den < 1.0:
         den = 1.0  # ∂f/∂z > 0 would amplify: fall back to explicit Euler for that step
-    state[0] = z + h * f / den
-    ydot = (alpha * state[0] + c0 * v) / (c0 + c1)
-    return c1 * ydot * 1000.0
+    zn = z + h * f / den
+    ydot = (alpha * zn + c0 * v) / (c0 + c1)
+    return zn, c1 * ydot * 1000.0
+
+
+@numba.njit(cache=True)
+def mr_step(
+    state: np.ndarray, xdot_m_s: float, i_cmd: float, h: float, params: np.ndarray
+) -> float:
+    """Advance [z, i] by h seconds at piston velocity ẋ (m/s) and current command; return F (N).
+
+    Current: exact first-order lag with i_cmd held (`current_step`). z: one linearly implicit
+    Euler step (`z_step`). Loops that take many substeps call those two directly with the decay
+    and the current-dependent parameters cached.
+    """
+    state[1] = current_step(state[1], i_cmd, math.exp(-h / params[13]))
+    bw = np.zeros(6)
+    params_at(params, state[1], bw)
+    z, force = z_step(state[0], xdot_m_s, h, bw, params[12])
+    state[0] = z
+    return force
 
 
 def simulate_sine(

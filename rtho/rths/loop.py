@@ -36,6 +36,7 @@ from typing import Any
 
 import numba
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from rtho.channels import Channels
 from rtho.control_laws import clipped_optimal, rild_coefficient, rild_step
@@ -354,7 +355,10 @@ def c2_control(
     cs: np.ndarray,
     out: np.ndarray,
 ) -> int:
-    """Case-2 controller step; cs = [target, acc_prev, u_prev, i_cmd, f_c, x_b_prev]."""
+    """Case-2 controller step; cs = [target, acc_prev, u_prev, i_cmd, f_c, x_b_prev].
+
+    sn = [structure state (2n), scratch (2n)]: the second half is the update's work space.
+    """
     dt = npar[0]
     nd = 6
     x_meas = meas[0]
@@ -384,7 +388,7 @@ def c2_control(
     out[k, 20] = meas[2]
     if code != 0:
         return code
-    tmp = np.empty(2 * nd)
+    tmp = sn[2 * nd :]
     for i in range(2 * nd):
         acc = Bdn[i, 0] * ag[k] + Bdn[i, 1] * fbase
         for j in range(2 * nd):
@@ -674,7 +678,22 @@ def run_test(
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> TestResult:
-    """Run one numerical or RTHS test (see the module docstring and docs/ARCHITECTURE.md)."""
+    """Run one numerical or RTHS test (see the module docstring and docs/ARCHITECTURE.md).
+
+    The test's linear algebra is small (gate eigenvalues, ZOH matrix exponentials, the
+    identification fit), so BLAS runs single-threaded: otherwise idle BLAS worker threads
+    spin-wait on the loop's cores after the gate and about doubled the loop's CPU time.
+    """
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run_test(request, rig, should_stop, progress)
+
+
+def _run_test(
+    request: TestRequest,
+    rig: Rig | None,
+    should_stop: Callable[[], bool] | None,
+    progress: Callable[[float], None] | None,
+) -> TestResult:
     _validate(request)
     opts = {**DEFAULT_OPTIONS, **(request.options or {})}
     rate = int(request.rate_hz)
@@ -824,7 +843,7 @@ def run_test(
         Cacc = np.zeros((nd, 2 * nd + 1))
         Cacc[:, : 2 * nd] = C[2 * nd : 3 * nd]
         Cacc[:, 2 * nd] = D[2 * nd : 3 * nd, 1]
-        sn = np.zeros(2 * nd)
+        sn = np.zeros(4 * nd)  # state + scratch (c2_control)
         npar = np.array([dt])
         eta, omega_f = float(request.params["eta"]), float(request.params["omega_f"])
         kb_iso = float(b.K[0, 0] - (-b.K[0, 1:]).sum()) if nd > 1 else float(b.K[0, 0])

@@ -25,12 +25,21 @@ Case 2, "sim-actuator-mr" (physics reference §5.1, RTHS benchmark of Silva et a
     with the large-scale MR damper of `rtho.mr_damper` as the specimen. Benchmark nominal values
     [V]; m_e = 200 kg is OURS (a 250-kN actuator piston and rod, ≈ 120 kg, plus the connection
     plate and clevis, ≈ 80 kg). Integration (ours): classical RK4 on [q, q̇, f_a, x, ẋ, z] with
-    substeps h ≤ 1/8192 s (8 per step at 1024 Hz), the driver current advanced exactly with its
-    first-order lag at the start of each substep; the fastest linearised modes (servo-valve,
-    oil column on m_e, damper pre-yield stiffness αA on m_e, z saturation) keep |hλ| < 0.7, well
-    inside RK4's stability region. Sensors: LVDT and load cell with the benchmark's noise
-    (1.6e-5 m and 2.2 N rms) and 18-bit quantisation; command saturation at the stroke (the
-    benchmark's ±3.8 V mapped onto the stroke, ours).
+    a base substep h ≤ 1/4096 s (4 per step at 1024 Hz), the driver current advanced exactly with
+    its first-order lag at the start of each substep (`rtho.mr_damper.current_step`; the
+    current-dependent damper parameters are cached while the current is constant). Step-size
+    control: the fastest state-independent linearised modes (servo-valve, oil column and damper
+    pre-yield stiffness αA on m_e) stay below |λ| ≈ 900 s⁻¹ (Jacobian eigenvalue scan over
+    0-2.5 A, 0-1 m/s, 0-100 % of z saturation); the Bouc-Wen z mode at saturation has
+    |λ| ≈ |ẋ - ẏ| √(8βA) (mm/s), up to ≈ 1.1e4 s⁻¹ at 0 A and 1 m/s. Each step halves h (up to
+    8 times finer) until |hλ| <= 0.7 for the velocity at the start of the step, well inside
+    RK4's stability region (≈ 2.8). Check (ours, LA02-standin × 0.2 at 1024 Hz): against a
+    1/32768-s reference, passive runs agree to 3e-8 relative in the isolation drift and at the
+    sensor-noise floor in the force with both 1/8192 s and 1/4096 s; clipped-optimal runs differ
+    by ≈ 1 % in peak acceleration between any two step sizes (the switching is sensitive to
+    round-off), the same for 1/8192 s as for 1/4096 s. Sensors: LVDT and load cell with the
+    benchmark's noise (1.6e-5 m and 2.2 N rms) and 18-bit quantisation; command saturation at
+    the stroke (the benchmark's ±3.8 V mapped onto the stroke, ours).
 
 Model uncertainty: `perturb=True` draws the benchmark's 1σ values for case 2 (a3 ± 1.3,
 β1 ± 3.3, β2 ± 3.3e3) and 2 % (ours) on each case-1 table parameter and story stiffness, from the
@@ -46,7 +55,7 @@ import numba
 import numpy as np
 import scipy.linalg
 
-from rtho.mr_damper import default_params, mr_step
+from rtho.mr_damper import current_step, default_params, params_at, z_step
 from rtho.structures import TWO_STORY_FLOOR_MASSES_KG, modal_damping_matrix, two_story_specimen
 
 G = 9.80665  # standard gravity, m/s²
@@ -89,7 +98,10 @@ ACT_NOISE = {"disp": 1.6e-5, "force": 2.2}  # benchmark rms (physics ref §5.1)
 ADC18 = 2.0**18  # benchmark: 18-bit quantisation
 ACT_MEAS_NAMES = ("disp", "force", "current")
 ACT_FORCE_RANGE_N = 250e3  # 250-kN load cell range (seed: 250-kN MTS actuator)
-MAX_SUBSTEP_S = 1.0 / 8192.0  # ours, see the module docstring
+MAX_SUBSTEP_S = 1.0 / 8192.0  # ours: ideal transfer system (first-order z step), see docstring
+RK4_MAX_SUBSTEP_S = 1.0 / 4096.0  # ours: actuator RK4 base substep, refined (see docstring)
+RK4_HLAMBDA_MAX = 0.7  # ours: |h λ| bound for the actuator RK4 (stability limit ≈ 2.8)
+LAMBDA_FIXED_MAX = 900.0  # 1/s, ours: fastest state-independent mode (eigenvalue scan)
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -139,30 +151,23 @@ def table_exchange(
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _act_deriv(s: np.ndarray, xc: float, p: np.ndarray, bw: np.ndarray, ds: np.ndarray) -> None:
-    """Derivative of [q, q̇, f_a, x, ẋ, z] (z in mm); bw = [α, c0, c1, β, A] at this current."""
-    a1b0, a2, a3, b1, b2, me = p[0], p[1], p[2], p[3], p[4], p[5]
-    alpha, c0, c1, beta, a_bw = bw[0], bw[1], bw[2], bw[3], bw[4]
+def _act_deriv(
+    s: np.ndarray, xc: float, p: np.ndarray, bw: np.ndarray, a_bw: float, ds: np.ndarray
+) -> None:
+    """Derivative of [q, q̇, f_a, x, ẋ, z] (z in mm); bw = `params_at` cache at this current."""
+    a1b0, a2, a3, b1, b2, inv_me = p[0], p[1], p[2], p[3], p[4], p[6]
+    alpha, c0, c1, beta, g = bw[0], bw[1], bw[2], bw[3], bw[5]
     v = s[4] * 1000.0
     z = s[5]
-    ydot = (alpha * z + c0 * v) / (c0 + c1)
+    ydot = (alpha * z + c0 * v) * g
     f_mr = c1 * ydot * 1000.0  # N (mr_damper model, kN·mm·s inside)
     r = v - ydot
     ds[0] = s[1]
     ds[1] = a1b0 * (xc - s[3]) - b1 * s[1] - b2 * s[0]
     ds[2] = s[0] - a3 * s[2] - a2 * s[4]
     ds[3] = s[4]
-    ds[4] = (s[2] - f_mr) / me
+    ds[4] = (s[2] - f_mr) * inv_me
     ds[5] = -beta * abs(r) * z * abs(z) - beta * r * z * z + a_bw * r
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _bw_params(mrp: np.ndarray, cur: float, bw: np.ndarray) -> None:
-    for j in range(4):
-        pa = mrp[3 * j]
-        pb = mrp[3 * j + 1]
-        bw[j] = pb + (pa - pb) * math.exp(-mrp[3 * j + 2] * cur)
-    bw[4] = mrp[12]
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -183,7 +188,8 @@ def actuator_exchange(
     """Hold u = [x_c (m), i_cmd (A)] over one step with nsub RK4 substeps, then sample sensors.
 
     s = [q, q̇, f_a, x, ẋ, z, i]. The command is saturated at ±qrange[0] (actuator stroke).
-    `work` is (6, 6) scratch (no allocation in the hot path).
+    `work` is (6, 6) scratch (no allocation in the hot path); its last row caches the damper
+    parameters at the last current (`rtho.mr_damper.params_at`), so keep it between steps.
     """
     xc = u[0]
     if xc > qrange[0]:
@@ -191,31 +197,40 @@ def actuator_exchange(
     elif xc < -qrange[0]:
         xc = -qrange[0]
     ic = u[1]
-    tau = mrp[13]
     k1 = work[0]
     k2 = work[1]
     k3 = work[2]
     k4 = work[3]
     tmp = work[4]
-    bw = work[5]
-    decay = math.exp(-h / tau)
-    for _ in range(nsub):
-        s[6] = ic + (s[6] - ic) * decay
-        _bw_params(mrp, s[6], bw)
-        _act_deriv(s, xc, p, bw, k1)
+    cache = work[5]  # [α, c0, c1, β, i, 1/(c0+c1)] (mr_damper.params_at)
+    a_bw = mrp[12]
+    # step-size control (see the module docstring): the z mode at saturation has
+    # |λ| ≈ |ẋ - ẏ| sqrt(8 β A) (mm/s); refine h until |h λ| <= RK4_HLAMBDA_MAX.
+    params_at(mrp, s[6], cache)
+    lam = max(LAMBDA_FIXED_MAX, 1000.0 * abs(s[4]) * math.sqrt(8.0 * cache[3] * a_bw))
+    n = nsub
+    hh = h
+    while lam * hh > RK4_HLAMBDA_MAX and n < 8 * nsub:
+        n *= 2
+        hh *= 0.5
+    decay = math.exp(-hh / mrp[13])
+    for _ in range(n):
+        s[6] = current_step(s[6], ic, decay)
+        params_at(mrp, s[6], cache)
+        _act_deriv(s, xc, p, cache, a_bw, k1)
         for j in range(6):
-            tmp[j] = s[j] + 0.5 * h * k1[j]
-        _act_deriv(tmp, xc, p, bw, k2)
+            tmp[j] = s[j] + 0.5 * hh * k1[j]
+        _act_deriv(tmp, xc, p, cache, a_bw, k2)
         for j in range(6):
-            tmp[j] = s[j] + 0.5 * h * k2[j]
-        _act_deriv(tmp, xc, p, bw, k3)
+            tmp[j] = s[j] + 0.5 * hh * k2[j]
+        _act_deriv(tmp, xc, p, cache, a_bw, k3)
         for j in range(6):
-            tmp[j] = s[j] + h * k3[j]
-        _act_deriv(tmp, xc, p, bw, k4)
+            tmp[j] = s[j] + hh * k3[j]
+        _act_deriv(tmp, xc, p, cache, a_bw, k4)
         for j in range(6):
-            s[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-    _bw_params(mrp, s[6], bw)
-    f = bw[2] * (bw[0] * s[5] + bw[1] * s[4] * 1000.0) / (bw[1] + bw[2]) * 1000.0
+            s[j] += hh / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+    params_at(mrp, s[6], cache)
+    f = cache[2] * (cache[0] * s[5] + cache[1] * s[4] * 1000.0) / (cache[1] + cache[2]) * 1000.0
     meas[0] = quantize(s[3] + noise[k, 0], qstep[0], qrange[0])
     meas[1] = quantize(f + noise[k, 1], qstep[1], qrange[1])
     meas[2] = s[6]
@@ -227,26 +242,37 @@ def ideal_mr_exchange(
 ) -> None:
     """Ideal transfer system (numerical model): the damper moves linearly to u[0] over the step.
 
-    s = [x, z, i]; the damper's z and current advance with `mr_step` substeps; no noise.
+    s = [x, z, i, cache(6)] (length 9; s[3:9] caches the current-dependent damper parameters,
+    `rtho.mr_damper.params_at`); z and the current advance as in `rtho.mr_damper.mr_step`
+    substeps (same arithmetic, decay and parameters computed once instead of per substep).
+    No noise.
     """
+    if s.shape[0] < 9:
+        raise ValueError("ideal_mr_exchange: s needs 9 entries [x, z, i, cache(6)]")
     v = (u[0] - s[0]) / (nsub * h)
-    st2 = np.empty(2)
-    st2[0] = s[1]
-    st2[1] = s[2]
+    cache = s[3:9]
+    decay = math.exp(-h / mrp[13])
+    a_bw = mrp[12]
+    ic = u[1]
+    z = s[1]
+    cur = s[2]
     f = 0.0
     for _ in range(nsub):
-        f = mr_step(st2, v, u[1], h, mrp)
+        cur = current_step(cur, ic, decay)
+        params_at(mrp, cur, cache)
+        z, f = z_step(z, v, h, cache, a_bw)
     s[0] = u[0]
-    s[1] = st2[0]
-    s[2] = st2[1]
+    s[1] = z
+    s[2] = cur
     meas[0] = s[0]
     meas[1] = f
     meas[2] = s[2]
 
 
-def substeps_for(rate_hz: int) -> int:
-    """Substeps per loop step so that h <= 1/8192 s (ours)."""
-    return max(1, math.ceil(1.0 / (rate_hz * MAX_SUBSTEP_S) - 1e-12))
+def substeps_for(rate_hz: int, max_substep_s: float | None = None) -> int:
+    """Substeps per loop step so that h <= max_substep_s (default MAX_SUBSTEP_S, 1/8192 s)."""
+    hmax = MAX_SUBSTEP_S if max_substep_s is None else max_substep_s
+    return max(1, math.ceil(1.0 / (rate_hz * hmax) - 1e-12))
 
 
 # ---------------------------------------------------------------- plant builders
@@ -397,8 +423,9 @@ class ActuatorPlant:
                 p[name] = p[name] + sig * rng.standard_normal()
             p["a3"] = max(p["a3"], 0.1)
         vec = np.array([p[n] for n in ("a1b0", "a2", "a3", "beta1", "beta2", "m_e")])
+        vec = np.append(vec, 1.0 / p["m_e"])  # p[6] = 1/m_e for the derivative kernel
         mrp = default_params() if tau_s is None else default_params(tau_s)
-        nsub = substeps_for(rate_hz)
+        nsub = substeps_for(rate_hz, RK4_MAX_SUBSTEP_S)
         rows = n_steps + ramp_margin(rate_hz)
         nstd = np.array([ACT_NOISE["disp"], ACT_NOISE["force"]])
         nz = rng.standard_normal((rows, 2)) * nstd if noise else np.zeros((rows, 2))

@@ -362,7 +362,7 @@ class NumericalRig(_SimRigBase):
             self.mrp = default_params()
             self.nsub = substeps_for(rate)
             self.h = 1.0 / (rate * self.nsub)
-            self.s = np.zeros(3)
+            self.s = np.zeros(9)  # [x, z, i] + parameter cache (plants.ideal_mr_exchange)
             self.y = np.zeros(3)
             five_story()  # validate the model builds
         else:

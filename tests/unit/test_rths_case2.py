@@ -81,3 +81,86 @@ def test_perturbed_plant_is_seeded(record: GroundMotion) -> None:
     c = run_test(TestRequest(**req, seed=2))
     assert np.array_equal(a.channels["measured_disp"], b.channels["measured_disp"])
     assert not np.array_equal(a.channels["measured_disp"], c.channels["measured_disp"])
+
+
+def test_actuator_substep_is_converged(record: GroundMotion, monkeypatch) -> None:
+    """The RK4 base substep (1/4096 s, refined by the step-size control) is converged."""
+    import rtho.rths.plants as plants
+
+    short = GroundMotion("short", record.dt, record.acc[:500])
+    req = TestRequest(
+        "five-story-mr", "rths", PARAMS, short, 0.2, options={"control": "passive-off"}
+    )
+    base = run_test(req)
+    monkeypatch.setattr(plants, "RK4_MAX_SUBSTEP_S", 1.0 / 32768.0)
+    fine = run_test(req)
+    assert base.status == fine.status == "completed"
+    xb, xf = base.channels["disp_base"], fine.channels["disp_base"]
+    assert np.max(np.abs(xb - xf)) < 1e-5 * np.max(np.abs(xf))
+    fb, ff = base.channels["damper_force"], fine.channels["damper_force"]
+    assert np.max(np.abs(fb - ff)) < 1e-3 * np.max(np.abs(ff))
+
+
+def test_step_size_control_at_the_velocity_limit() -> None:
+    """At 1 m/s and 0 A with z saturated (|λ| ≈ 1.1e4 1/s) one step matches a fine reference."""
+    from rtho.mr_damper import A_BW, BETA_MM2
+    from rtho.rths.plants import ActuatorPlant, actuator_exchange
+
+    plant = ActuatorPlant.build(1024, 10, 0, 0.25, noise=False)
+    zsat = float(np.sqrt(A_BW / (2.0 * BETA_MM2[0])))
+    out = []
+    for nsub in (plant.nsub, 64):
+        s = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 0.9 * zsat, 0.0])
+        meas = np.zeros(3)
+        for k in range(3):
+            actuator_exchange(
+                s,
+                np.array([0.001 * (k + 1), 0.0]),
+                plant.p,
+                plant.mrp,
+                nsub,
+                1.0 / (1024 * nsub),
+                plant.noise,
+                k,
+                plant.qstep,
+                plant.qrange,
+                meas,
+                np.zeros((6, 6)),
+            )
+        out.append(s.copy())
+    assert np.all(np.isfinite(out[0]))
+    assert out[0][5] == pytest.approx(out[1][5], rel=1e-4)
+    assert out[0][3] == pytest.approx(out[1][3], rel=1e-4)
+
+
+def test_current_snap_and_parameter_cache() -> None:
+    from rtho.mr_damper import CURRENT_SNAP_A, current_step, default_params, mr_step, params_at
+    from rtho.rths.plants import ideal_mr_exchange
+
+    i = 2.5
+    for _ in range(200000):
+        i = current_step(i, 0.0, np.exp(-1.0 / 8192.0 / 0.015))
+        if i == 0.0:
+            break
+    assert i == 0.0  # no denormal tail: snapped once within CURRENT_SNAP_A
+    assert CURRENT_SNAP_A < 1e-9
+    p = default_params()
+    bw = np.zeros(6)
+    params_at(p, 1.3, bw)
+    fresh = np.zeros(6)
+    params_at(p, 1.3, fresh)
+    bw_stale = bw.copy()
+    params_at(p, 1.3, bw)  # cache hit leaves it unchanged
+    assert np.array_equal(bw, bw_stale) and np.array_equal(bw, fresh)
+    # the cached ideal transfer system reproduces mr_step substeps exactly
+    s = np.zeros(9)
+    ref = np.array([0.0, 0.0])
+    meas = np.zeros(3)
+    nsub, h = 8, 1.0 / 8192.0
+    for k in range(200):
+        u = np.array([0.01 * np.sin(0.05 * k), 2.5 if (k // 40) % 2 else 0.0])
+        v = (u[0] - s[0]) / (nsub * h)
+        for _ in range(nsub):
+            f_ref = mr_step(ref, v, u[1], h, p)
+        ideal_mr_exchange(s, u, p, nsub, h, meas)
+        assert meas[1] == f_ref and s[1] == ref[0] and s[2] == ref[1]

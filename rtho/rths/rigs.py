@@ -183,7 +183,8 @@ class _SimRigBase:
         return min(self.step_index, rows - 1)
 
     def _noise_rows(self) -> int:
-        raise NotImplementedError
+        """Rows of pre-drawn sensor noise; every simulated rig class defines its own."""
+        raise NotImplementedError(f"{type(self).__name__} must define _noise_rows")
 
     def safe_stop(self, last_command: np.ndarray) -> None:
         """Ramp the displacement command to 0 at 25 % of the velocity limit, then hold 0.25 s."""

@@ -50,12 +50,15 @@ CASES: dict[str, dict[str, Any]] = {
 MODES = ("numerical", "rths")
 
 
-def _time_run_test(case: str, mode: str) -> dict[str, float]:
+def _time_run_test(case: str, mode: str, cold_gate: bool = False) -> dict[str, float]:
     from rtho.catalog import load_record
     from rtho.rths.loop import TestRequest, run_test
+    from rtho.rths.stability import case1_critical_delay
 
     c = CASES[case]
     req = TestRequest(case, mode, dict(c["params"]), load_record(c["record"]), c["scale"], RATE_HZ)
+    if cold_gate:
+        case1_critical_delay.cache_clear()  # as if every test brought a new c_b
     cpu0 = time.process_time()
     t0 = time.perf_counter()
     res = run_test(req)
@@ -74,14 +77,30 @@ def _time_run_test(case: str, mode: str) -> dict[str, float]:
 
 
 def measure_run_test(case: str, mode: str, repeats: int) -> dict[str, Any]:
-    """Warm-up call (compile time) then `repeats` timed calls of run_test."""
+    """Warm-up call (compile time) then `repeats` timed calls of run_test.
+
+    Medians, and the best of the calls (the least disturbed by other load on the machine). For
+    case-1 RTHS also calls with the gate's c_b cache cleared (a new candidate every test; case
+    2's gate does not depend on the candidate, see rtho.rths.stability).
+    """
     first = _time_run_test(case, mode)
     runs = [_time_run_test(case, mode) for _ in range(repeats)]
     wall = statistics.median(r["wall_s"] for r in runs)
     duration = runs[0]["duration_s"]
     loop = statistics.median(r["loop_wall_s"] for r in runs)
     cpu = statistics.median(r["cpu_s"] for r in runs)
+    extra: dict[str, Any] = {
+        "x_real_time_best": duration / min(r["wall_s"] for r in runs),
+        "x_real_time_loop_best": duration / min(r["loop_wall_s"] for r in runs),
+        "x_real_time_cpu_best": duration / min(r["cpu_s"] for r in runs),
+    }
+    if case == "two-story" and mode == "rths":
+        cold = [_time_run_test(case, mode, cold_gate=True) for _ in range(repeats)]
+        extra["x_real_time_cold_gate"] = duration / statistics.median(r["wall_s"] for r in cold)
+        extra["x_real_time_cold_gate_best"] = duration / min(r["wall_s"] for r in cold)
+        extra["runs_cold_gate"] = cold
     return {
+        **extra,
         "case": case,
         "mode": mode,
         "duration_s": duration,
@@ -182,7 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--no-diagnostic", action="store_true", help="skip the 1-thread pass")
     args = parser.parse_args(argv)
-    repeats = args.repeats or (1 if args.quick else 3)
+    repeats = args.repeats or (1 if args.quick else 5)
     data = measure(repeats)
     diag = None if args.no_diagnostic else single_thread_blas(1)
     if diag is not None:
@@ -205,7 +224,38 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"{r['duration_s']:.1f}-s record, median wall {1e3 * r['wall_s_median']:.0f} ms",
             )
         )
+        rows.append(
+            Row(
+                f"{key}: × real time, end to end, best call",
+                r["x_real_time_best"],
+                "×",
+                TARGET_X_REAL_TIME if full else None,
+                "higher" if full else "",
+                "{:.0f}",
+                "least disturbed of the timed calls",
+            )
+        )
+        if "x_real_time_cold_gate" in r:
+            rows.append(
+                Row(
+                    f"{key}: × real time, end to end, gate cache cleared",
+                    r["x_real_time_cold_gate"],
+                    "×",
+                    TARGET_X_REAL_TIME,
+                    "higher",
+                    "{:.0f}",
+                    f"new c_b every test; best call {r['x_real_time_cold_gate_best']:.0f}×",
+                )
+            )
         rows.append(Row(f"{key}: × real time, loop only", r["x_real_time_loop"], "×", fmt="{:.0f}"))
+        rows.append(
+            Row(
+                f"{key}: × real time, loop only, best call",
+                r["x_real_time_loop_best"],
+                "×",
+                fmt="{:.0f}",
+            )
+        )
         rows.append(
             Row(
                 f"{key}: × real time, CPU time",

@@ -18,7 +18,8 @@ actuator imposes the isolation drift on the MR damper; the RILD law gives the de
 clipped-optimal control switches the current; the load cell force is fed back.
 
 Simulated rigs run the whole test inside compiled kernels (`*_advance(k0, k1, ...)`): unpaced
-calls them on 0.05-s chunks, paced calls them one step at a time against absolute
+calls them on 0.05-s chunks when a should_stop or progress callback polls (once for the whole
+record otherwise), paced calls them one step at a time against absolute
 time.perf_counter deadlines (gc disabled meanwhile), so both modes run the same code and give
 bit-identical channels. Other rigs (hardware adapters) go through `Rig.exchange` each step with
 the same compiled controller step. The numerical rig runs case 1 as the exact (ZOH) linear model
@@ -36,7 +37,7 @@ from typing import Any
 
 import numba
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from rtho.channels import Channels
 from rtho.control_laws import clipped_optimal, rild_coefficient, rild_step
@@ -211,18 +212,18 @@ def c1_control(
         code = divergence_code(err, xb, lim[3], lim[4])
     if code == 0 and not math.isfinite(force):
         code = 6
-    out[k, 0] = k * dt
-    out[k, 1] = ag[k]
-    out[k, 2] = meas[1]
-    out[k, 3] = meas[2]
-    out[k, 4] = meas[3]
-    out[k, 5] = xb
-    out[k, 6] = meas[5] - xg[k]
-    out[k, 7] = meas[6] - xg[k]
-    out[k, 8] = d_cur
-    out[k, 9] = x_meas
-    out[k, 10] = cs[4]
-    out[k, 11] = force
+    out[0, k] = k * dt
+    out[1, k] = ag[k]
+    out[2, k] = meas[1]
+    out[3, k] = meas[2]
+    out[4, k] = meas[3]
+    out[5, k] = xb
+    out[6, k] = meas[5] - xg[k]
+    out[7, k] = meas[6] - xg[k]
+    out[8, k] = d_cur
+    out[9, k] = x_meas
+    out[10, k] = cs[4]
+    out[11, k] = force
     if code != 0:
         return code
     xbn = Adn[0, 0] * xb + Adn[0, 1] * vb + Bdn[0, 0] * ag[k] + Bdn[0, 1] * force
@@ -249,7 +250,7 @@ def c1_control(
     if not math.isfinite(u):
         u = u_prev
         code = 6
-    out[k, 10] = u
+    out[10, k] = u
     cs[0] = xbn
     cs[1] = vbn
     cs[2] = d
@@ -312,21 +313,25 @@ def c1_num_advance(
     ag: np.ndarray,
     y: np.ndarray,
     dt: float,
+    cs: np.ndarray,
     out: np.ndarray,
 ) -> int:
-    """Case-1 numerical model over steps k0..k1-1 (exact ZOH); logs C1_NUM_CHANNELS."""
+    """Case-1 numerical model over steps k0..k1-1 (exact ZOH); logs C1_NUM_CHANNELS.
+
+    On abort cs[5] = code, cs[6] = step. `y` holds the outputs, then the next state (scratch).
+    """
+    n = s.shape[0]
+    tmp = np.empty(n)
     for k in range(k0, k1):
-        n = s.shape[0]
         for r in range(Cout.shape[0]):
             acc = 0.0
             for j in range(n):
                 acc += Cout[r, j] * s[j]
             y[r] = acc
-        out[k, 0] = k * dt
-        out[k, 1] = ag[k]
+        out[0, k] = k * dt
+        out[1, k] = ag[k]
         for r in range(Cout.shape[0]):
-            out[k, 2 + r] = y[r]
-        tmp = np.empty(n)
+            out[2 + r, k] = y[r]
         for i in range(n):
             acc = Bd[i, 0] * ag[k]
             for j in range(n):
@@ -335,6 +340,8 @@ def c1_num_advance(
         for i in range(n):
             s[i] = tmp[i]
         if not math.isfinite(s[0]):
+            cs[5] = 6.0
+            cs[6] = k
             return 6
     return 0
 
@@ -371,21 +378,21 @@ def c2_control(
         code = 3
     if code == 0:
         code = divergence_code(err, sn[0], lim[3], lim[4])
-    out[k, 0] = k * dt
-    out[k, 1] = ag[k]
+    out[0, k] = k * dt
+    out[1, k] = ag[k]
     for r in range(nd):
         acc = Cacc[r, 2 * nd] * fbase
         for j in range(2 * nd):
             acc += Cacc[r, j] * sn[j]
-        out[k, 2 + r] = acc
-        out[k, 2 + nd + r] = sn[r]
-    out[k, 14] = d_cur
-    out[k, 15] = x_meas
-    out[k, 16] = cs[2]
-    out[k, 17] = fbase
-    out[k, 18] = f_meas
-    out[k, 19] = cs[4]
-    out[k, 20] = meas[2]
+        out[2 + r, k] = acc
+        out[2 + nd + r, k] = sn[r]
+    out[14, k] = d_cur
+    out[15, k] = x_meas
+    out[16, k] = cs[2]
+    out[17, k] = fbase
+    out[18, k] = f_meas
+    out[19, k] = cs[4]
+    out[20, k] = meas[2]
     if code != 0:
         return code
     tmp = sn[2 * nd :]
@@ -428,7 +435,7 @@ def c2_control(
     if not math.isfinite(u):
         u = u_prev
         code = 6
-    out[k, 16] = u
+    out[16, k] = u
     cs[0] = xbn
     cs[1] = a_rel
     cs[2] = u
@@ -611,6 +618,8 @@ def _drive(
     """Run advance over 0..n; returns (steps done, abort code, interrupted, lateness, wall s)."""
     chunk = max(1, round(POLL_S / dt))
     t_start = time.perf_counter()
+    if not paced and should_stop is None and progress is None:
+        chunk = max(n, 1)  # nobody polls: one compiled call (same kernel, same numbers)
     if not paced:
         k = 0
         while k < n:
@@ -684,8 +693,19 @@ def run_test(
     identification fit), so BLAS runs single-threaded: otherwise idle BLAS worker threads
     spin-wait on the loop's cores after the gate and about doubled the loop's CPU time.
     """
-    with threadpool_limits(limits=1, user_api="blas"):
+    with _blas_controller().limit(limits=1, user_api="blas"):
         return _run_test(request, rig, should_stop, progress)
+
+
+_BLAS: list[ThreadpoolController] = []
+
+
+def _blas_controller() -> ThreadpoolController:
+    """One ThreadpoolController per process: building it scans the loaded libraries (≈ 0.3 ms),
+    setting a limit through it costs ≈ 10 µs."""
+    if not _BLAS:
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0]
 
 
 def _run_test(
@@ -765,19 +785,19 @@ def _run_test(
     coef = comp.coefficients()
     if case == "two-story" and numerical:
         spec = C1_NUM_CHANNELS
-        out = np.full((n, len(spec)), np.nan)
+        out = np.empty((len(spec), n))  # one row per channel
         assert isinstance(rig, NumericalRig)
         s, Ad, Bd, Cout, y = rig.s, rig.Ad, rig.Bd, rig.Cout, rig.y
 
         def advance(k0: int, k1: int) -> int:
-            return c1_num_advance(k0, k1, s, Ad, Bd, Cout, ag, y, dt, out)
+            return c1_num_advance(k0, k1, s, Ad, Bd, Cout, ag, y, dt, cs, out)
 
-        step_slot = None
+        step_slot = 6
         cs = np.zeros(8)
         last_cmd: Callable[[], np.ndarray] = lambda: np.zeros(1)  # noqa: E731
     elif case == "two-story":
         spec = C1_CHANNELS
-        out = np.full((n, len(spec)), np.nan)
+        out = np.empty((len(spec), n))  # one row per channel
         vg, xg = ground_kinematics(ag, dt)
         cb = float(request.params["cb"])
         mb, kb = TWO_STORY_BASE_MASS_KG, TWO_STORY_KB_N_M
@@ -829,12 +849,15 @@ def _run_test(
             order = _order(rig, TABLE_MEAS_NAMES)
 
             def control(k: int, m: np.ndarray) -> int:
-                return c1_control(k, m, ag, xg, vg, Adn, Bdn, npar, coef, lim, cs, out)
+                code = c1_control(k, m, ag, xg, vg, Adn, Bdn, npar, coef, lim, cs, out)
+                if code:
+                    cs[5], cs[6] = code, k  # as c1_rths_advance: the abort step
+                return code
 
             advance = _generic_advance(rig, control, last_cmd, order)
     else:
         spec = C2_CHANNELS
-        out = np.full((n, len(spec)), np.nan)
+        out = np.empty((len(spec), n))  # one row per channel
         b = five_story()
         A, B, C, D = b.state_space()
         dn = discretize(A, B, C, D, dt, hold="zoh")
@@ -921,7 +944,10 @@ def _run_test(
             order = _order(rig, ACT_MEAS_NAMES)
 
             def control(k: int, m: np.ndarray) -> int:
-                return c2_control(k, m, ag, Adn, Bdn, Cacc, sn, npar, law, coef, lim, cs, out)
+                code = c2_control(k, m, ag, Adn, Bdn, Cacc, sn, npar, law, coef, lim, cs, out)
+                if code:
+                    cs[6], cs[7] = code, k  # as c2_rths_advance: the abort step
+                return code
 
             advance = _generic_advance(rig, control, last_cmd, order)
 
@@ -933,18 +959,14 @@ def _run_test(
     events: list[dict[str, Any]] = []
     status, reason = "completed", "completed"
     if code:
-        k_abort = (
-            int(cs[step_slot])
-            if step_slot is not None
-            else max(int(np.sum(np.isfinite(out[:, 0]))) - 1, 0)
-        )
+        k_abort = int(cs[step_slot])
         done = k_abort + 1
         events.append(_event(code, k_abort, dt, out, lim))
         status = "aborted"
         reason = f"aborted at t = {k_abort * dt:.3f} s: {CODE_REASONS.get(code, 'unknown')}"
     cmd_col = [i for i, (nm, _) in enumerate(spec) if nm == "command"]
     if cmd_col and hasattr(rig, "note_commands"):
-        rig.note_commands(out[:done, cmd_col[0]])
+        rig.note_commands(out[cmd_col[0], :done])
     if code or interrupted:
         rig.safe_stop(last_cmd())
         events.append({"t": done * dt, "kind": "safe_stop", "reason": "ramped to rest"})
@@ -952,7 +974,7 @@ def _run_test(
         status, reason = "interrupted", f"stopped on request at t = {done * dt:.3f} s"
     ch = Channels(dt=dt)
     for i, (name, unit) in enumerate(spec):
-        ch.add(name, out[:done, i].copy(), unit)
+        ch.add(name, out[i, :done], unit)  # contiguous row views: no second copy
     metrics = test_metrics(ch) if done > 0 else {}
     tracking: dict[str, Any] = {}
     if "target_disp" in ch and not numerical and done > 60:

@@ -25,7 +25,7 @@ Case 2, "sim-actuator-mr" (physics reference §5.1, RTHS benchmark of Silva et a
     with the large-scale MR damper of `rtho.mr_damper` as the specimen. Benchmark nominal values
     [V]; m_e = 200 kg is OURS (a 250-kN actuator piston and rod, ≈ 120 kg, plus the connection
     plate and clevis, ≈ 80 kg). Integration (ours): classical RK4 on [q, q̇, f_a, x, ẋ, z] with
-    a base substep h ≤ 1/4096 s (4 per step at 1024 Hz), the driver current advanced exactly with
+    a base substep h ≤ 1/2048 s (2 per step at 1024 Hz), the driver current advanced exactly with
     its first-order lag at the start of each substep (`rtho.mr_damper.current_step`; the
     current-dependent damper parameters are cached while the current is constant). Step-size
     control: the fastest state-independent linearised modes (servo-valve, oil column and damper
@@ -33,11 +33,17 @@ Case 2, "sim-actuator-mr" (physics reference §5.1, RTHS benchmark of Silva et a
     0-2.5 A, 0-1 m/s, 0-100 % of z saturation); the Bouc-Wen z mode at saturation has
     |λ| ≈ |ẋ - ẏ| √(8βA) (mm/s), up to ≈ 1.1e4 s⁻¹ at 0 A and 1 m/s. Each step halves h (up to
     8 times finer) until |hλ| <= 0.7 for the velocity at the start of the step, well inside
-    RK4's stability region (≈ 2.8). Check (ours, LA02-standin × 0.2 at 1024 Hz): against a
-    1/32768-s reference, passive runs agree to 3e-8 relative in the isolation drift and at the
-    sensor-noise floor in the force with both 1/8192 s and 1/4096 s; clipped-optimal runs differ
-    by ≈ 1 % in peak acceleration between any two step sizes (the switching is sensitive to
-    round-off), the same for 1/8192 s as for 1/4096 s. Sensors: LVDT and load cell with the
+    RK4's stability region (≈ 2.8); at the base substep 1/2048 s the fixed modes sit at
+    |hλ| ≈ 0.44. Check (ours, LA02-standin × 0.2, full record, 1024 Hz): against a 1/32768-s
+    reference, passive runs agree to 3.3e-8 (1/2048 s) and 1.5e-8 (1/4096 s) relative in the
+    isolation drift and at the sensor-noise floor in the force (8.5e-5 of the peak for both);
+    under clipped-optimal control the peak drift agrees within ≈ 0.3 % at every step size, but
+    the peak acceleration, set by switching spikes that depend on round-off, scatters by up to
+    ±10 % between any two step sizes with no trend towards the fine reference (perturbed plant,
+    seed 3: 0.636 / 0.757 / 0.721 / 0.705 m/s² at 1/2048, 1/4096, 1/8192, 1/32768 s; nominal,
+    seed 0: 0.659 / 0.659 / 0.665 / 0.662). A finer step does not remove that sensitivity (it is
+    the clipped-optimal chatter of the README's open item), so the base step is 1/2048 s (it was
+    1/4096 s, at twice the plant cost). Sensors: LVDT and load cell with the
     benchmark's noise (1.6e-5 m and 2.2 N rms) and 18-bit quantisation; command saturation at
     the stroke (the benchmark's ±3.8 V mapped onto the stroke, ours).
 
@@ -99,7 +105,7 @@ ADC18 = 2.0**18  # benchmark: 18-bit quantisation
 ACT_MEAS_NAMES = ("disp", "force", "current")
 ACT_FORCE_RANGE_N = 250e3  # 250-kN load cell range (seed: 250-kN MTS actuator)
 MAX_SUBSTEP_S = 1.0 / 8192.0  # ours: ideal transfer system (first-order z step), see docstring
-RK4_MAX_SUBSTEP_S = 1.0 / 4096.0  # ours: actuator RK4 base substep, refined (see docstring)
+RK4_MAX_SUBSTEP_S = 1.0 / 2048.0  # ours: actuator RK4 base substep, refined (see docstring)
 RK4_HLAMBDA_MAX = 0.7  # ours: |h λ| bound for the actuator RK4 (stability limit ≈ 2.8)
 LAMBDA_FIXED_MAX = 900.0  # 1/s, ours: fastest state-independent mode (eigenvalue scan)
 
@@ -150,24 +156,51 @@ def table_exchange(
         meas[r] = quantize(y + noise[k, r], qstep[r], qrange[r])
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _act_rhs(
+    s0: float,
+    s1: float,
+    s2: float,
+    s3: float,
+    s4: float,
+    s5: float,
+    xc: float,
+    p: np.ndarray,
+    alpha: float,
+    c0: float,
+    c1: float,
+    beta: float,
+    g: float,
+    a_bw: float,
+) -> tuple[float, float, float, float, float, float]:
+    """Derivative of [q, q̇, f_a, x, ẋ, z] (z in mm) at the damper parameters of this current.
+
+    Scalars in, a tuple out: the RK4 stages stay in registers (no scratch-array traffic).
+    """
+    a1b0, a2, a3, b1, b2, inv_me = p[0], p[1], p[2], p[3], p[4], p[6]
+    v = s4 * 1000.0
+    z = s5
+    ydot = (alpha * z + c0 * v) * g
+    f_mr = c1 * ydot * 1000.0  # N (mr_damper model, kN·mm·s inside)
+    r = v - ydot
+    return (
+        s1,
+        a1b0 * (xc - s3) - b1 * s1 - b2 * s0,
+        s0 - a3 * s2 - a2 * s4,
+        s4,
+        (s2 - f_mr) * inv_me,
+        -beta * abs(r) * z * abs(z) - beta * r * z * z + a_bw * r,
+    )
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _act_deriv(
     s: np.ndarray, xc: float, p: np.ndarray, bw: np.ndarray, a_bw: float, ds: np.ndarray
 ) -> None:
     """Derivative of [q, q̇, f_a, x, ẋ, z] (z in mm); bw = `params_at` cache at this current."""
-    a1b0, a2, a3, b1, b2, inv_me = p[0], p[1], p[2], p[3], p[4], p[6]
-    alpha, c0, c1, beta, g = bw[0], bw[1], bw[2], bw[3], bw[5]
-    v = s[4] * 1000.0
-    z = s[5]
-    ydot = (alpha * z + c0 * v) * g
-    f_mr = c1 * ydot * 1000.0  # N (mr_damper model, kN·mm·s inside)
-    r = v - ydot
-    ds[0] = s[1]
-    ds[1] = a1b0 * (xc - s[3]) - b1 * s[1] - b2 * s[0]
-    ds[2] = s[0] - a3 * s[2] - a2 * s[4]
-    ds[3] = s[4]
-    ds[4] = (s[2] - f_mr) * inv_me
-    ds[5] = -beta * abs(r) * z * abs(z) - beta * r * z * z + a_bw * r
+    d = _act_rhs(s[0], s[1], s[2], s[3], s[4], s[5], xc, p, bw[0], bw[1], bw[2], bw[3], bw[5], a_bw)
+    for j in range(6):
+        ds[j] = d[j]
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -188,8 +221,10 @@ def actuator_exchange(
     """Hold u = [x_c (m), i_cmd (A)] over one step with nsub RK4 substeps, then sample sensors.
 
     s = [q, q̇, f_a, x, ẋ, z, i]. The command is saturated at ±qrange[0] (actuator stroke).
-    `work` is (6, 6) scratch (no allocation in the hot path); its last row caches the damper
-    parameters at the last current (`rtho.mr_damper.params_at`), so keep it between steps.
+    `work` is (6, 6) scratch; its last row caches the damper parameters at the last current
+    (`rtho.mr_damper.params_at`), so keep it between steps. The state and the RK4 stages live in
+    scalars inside the step (the same operations in the same order as the array form, so the
+    same numbers, without the scratch-array loads and stores).
     """
     xc = u[0]
     if xc > qrange[0]:
@@ -197,11 +232,6 @@ def actuator_exchange(
     elif xc < -qrange[0]:
         xc = -qrange[0]
     ic = u[1]
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    tmp = work[4]
     cache = work[5]  # [α, c0, c1, β, i, 1/(c0+c1)] (mr_damper.params_at)
     a_bw = mrp[12]
     # step-size control (see the module docstring): the z mode at saturation has
@@ -214,21 +244,69 @@ def actuator_exchange(
         n *= 2
         hh *= 0.5
     decay = math.exp(-hh / mrp[13])
+    s0, s1, s2, s3, s4, s5, cur = s[0], s[1], s[2], s[3], s[4], s[5], s[6]
+    half = 0.5 * hh
+    sixth = hh / 6.0
     for _ in range(n):
-        s[6] = current_step(s[6], ic, decay)
-        params_at(mrp, s[6], cache)
-        _act_deriv(s, xc, p, cache, a_bw, k1)
-        for j in range(6):
-            tmp[j] = s[j] + 0.5 * hh * k1[j]
-        _act_deriv(tmp, xc, p, cache, a_bw, k2)
-        for j in range(6):
-            tmp[j] = s[j] + 0.5 * hh * k2[j]
-        _act_deriv(tmp, xc, p, cache, a_bw, k3)
-        for j in range(6):
-            tmp[j] = s[j] + hh * k3[j]
-        _act_deriv(tmp, xc, p, cache, a_bw, k4)
-        for j in range(6):
-            s[j] += hh / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        cur = current_step(cur, ic, decay)
+        params_at(mrp, cur, cache)
+        al, c0, c1, be, g = cache[0], cache[1], cache[2], cache[3], cache[5]
+        a0, a1, a2, a3, a4, a5 = _act_rhs(s0, s1, s2, s3, s4, s5, xc, p, al, c0, c1, be, g, a_bw)
+        b0, b1, b2, b3, b4, b5 = _act_rhs(
+            s0 + half * a0,
+            s1 + half * a1,
+            s2 + half * a2,
+            s3 + half * a3,
+            s4 + half * a4,
+            s5 + half * a5,
+            xc,
+            p,
+            al,
+            c0,
+            c1,
+            be,
+            g,
+            a_bw,
+        )
+        c_0, c_1, c_2, c_3, c_4, c_5 = _act_rhs(
+            s0 + half * b0,
+            s1 + half * b1,
+            s2 + half * b2,
+            s3 + half * b3,
+            s4 + half * b4,
+            s5 + half * b5,
+            xc,
+            p,
+            al,
+            c0,
+            c1,
+            be,
+            g,
+            a_bw,
+        )
+        d0, d1, d2, d3, d4, d5 = _act_rhs(
+            s0 + hh * c_0,
+            s1 + hh * c_1,
+            s2 + hh * c_2,
+            s3 + hh * c_3,
+            s4 + hh * c_4,
+            s5 + hh * c_5,
+            xc,
+            p,
+            al,
+            c0,
+            c1,
+            be,
+            g,
+            a_bw,
+        )
+        s0 += sixth * (a0 + 2.0 * b0 + 2.0 * c_0 + d0)
+        s1 += sixth * (a1 + 2.0 * b1 + 2.0 * c_1 + d1)
+        s2 += sixth * (a2 + 2.0 * b2 + 2.0 * c_2 + d2)
+        s3 += sixth * (a3 + 2.0 * b3 + 2.0 * c_3 + d3)
+        s4 += sixth * (a4 + 2.0 * b4 + 2.0 * c_4 + d4)
+        s5 += sixth * (a5 + 2.0 * b5 + 2.0 * c_5 + d5)
+    s[0], s[1], s[2], s[3], s[4], s[5], s[6] = s0, s1, s2, s3, s4, s5, cur
     params_at(mrp, s[6], cache)
     f = cache[2] * (cache[0] * s[5] + cache[1] * s[4] * 1000.0) / (cache[1] + cache[2]) * 1000.0
     meas[0] = quantize(s[3] + noise[k, 0], qstep[0], qrange[0])
@@ -376,13 +454,21 @@ class TablePlant:
             + [TABLE_SENSOR_NOISE["force"]]
             + [TABLE_SENSOR_NOISE["laser"]] * 2
         )
-        nz = rng.standard_normal((rows, 7)) * nstd if noise else np.zeros((rows, 7))
+        nz = _scaled_normal(rng, rows, nstd) if noise else np.zeros((rows, 7))
         full = np.array([stroke_m, ACC_RANGE, ACC_RANGE, ACC_RANGE, 1e4, 1.0, 1.0])
         step = 2.0 * full / ADC16
         if not noise:
             step = np.zeros(7)
         p["story_k1"], p["story_k2"] = float(story[0]), float(story[1])
         return cls(Ad, Bd, C.copy(), D.copy(), nz, step, full, np.zeros(7), p)
+
+
+def _scaled_normal(rng: np.random.Generator, rows: int, std: np.ndarray) -> np.ndarray:
+    """rng.standard_normal((rows, len(std))) * std, drawn and scaled in place (same numbers)."""
+    out = np.empty((rows, std.size))
+    rng.standard_normal(out=out)
+    np.multiply(out, std, out=out)
+    return out
 
 
 def ramp_margin(rate_hz: int) -> int:
@@ -428,7 +514,7 @@ class ActuatorPlant:
         nsub = substeps_for(rate_hz, RK4_MAX_SUBSTEP_S)
         rows = n_steps + ramp_margin(rate_hz)
         nstd = np.array([ACT_NOISE["disp"], ACT_NOISE["force"]])
-        nz = rng.standard_normal((rows, 2)) * nstd if noise else np.zeros((rows, 2))
+        nz = _scaled_normal(rng, rows, nstd) if noise else np.zeros((rows, 2))
         full = np.array([stroke_m, ACT_FORCE_RANGE_N])
         step = 2.0 * full / ADC18 if noise else np.zeros(2)
         return cls(vec, mrp, nsub, 1.0 / (rate_hz * nsub), nz, step, full, np.zeros(7), p)

@@ -4,7 +4,14 @@ Gate (ours, generalising the exact SDOF crossing of rths_anchors §4): the parti
 is modelled as the numerical substructure coupled to a linear model of the physical substructure
 through a pure interface delay τ (Padé approximant of order 6) on the interface displacement and
 velocity. The critical delay τ_cr is the smallest τ at which a closed-loop eigenvalue crosses into
-the right half-plane (log-spaced scan, then bisection). The expected delay is the identified
+the right half-plane. It is computed from the loop's crossing condition (`critical_delay`:
+the unit-gain frequencies of the undelayed loop from one Hamiltonian eigenproblem, then the
+inverse of the Padé phase at each), confirmed by closed-loop eigenvalues at a few delays, with
+the reference spectral-abscissa sweep (`critical_delay_sweep`: log-spaced scan, then bisection;
+≈ 160 eigenproblems) as the fallback; both give the same τ_cr to ~1e-13 relative over c_b =
+0.01-500 N·s/m (tests/unit/test_stability.py). The loop model depends only on c_b (case 1) and
+on nothing of the candidate (case 2), so τ_cr is cached on exactly that. The expected delay is
+the identified
 residual delay (compensation on: measured FRF over the model's FRF; off: the identified plant's
 own equivalent delay) plus one loop step for the interface (force sample-and-hold). The gate
 refuses when τ_cr < margin × τ_expected (margin 2 by default, ours).
@@ -21,6 +28,7 @@ aborts and ramps the rig down.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -152,13 +160,17 @@ def _max_real(A: np.ndarray) -> float:
     return float(np.max(np.linalg.eigvals(A).real))
 
 
-def critical_delay(
+def critical_delay_sweep(
     Mn: np.ndarray,
     Cn: np.ndarray,
     Kn: np.ndarray,
     phys: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 ) -> float:
-    """Smallest delay (s) that destabilises the loop; inf if none within the scan (0.5 s)."""
+    """Reference τ_cr: spectral-abscissa sweep over TAU_SCAN_S, then 40 bisections (~160 eigs).
+
+    `critical_delay` computes the same crossing from one Hamiltonian eigenproblem and falls
+    back to this sweep whenever its eigenvalue checks disagree.
+    """
     if _max_real(_closed_loop(Mn, Cn, Kn, phys, 0.0)) >= 0.0:
         return 0.0
     lo = 0.0
@@ -174,6 +186,187 @@ def critical_delay(
             return hi
         lo = float(tau)
     return math.inf
+
+
+def _pade_den_roots(order: int = PADE_ORDER) -> np.ndarray:
+    """Roots of the Padé denominator D(s) = Σ c_k s^k at τ = 1 (all in the left half-plane)."""
+    n = order
+    c = [
+        math.factorial(2 * n - k)
+        * math.factorial(n)
+        / (math.factorial(2 * n) * math.factorial(k) * math.factorial(n - k))
+        for k in range(n + 1)
+    ]
+    return np.roots(c[::-1])
+
+
+_PADE_ROOTS = _pade_den_roots()
+
+
+def _pade_phase(x: float) -> float:
+    """Unwrapped phase of the Padé all-pass at s = i x (τ = 1): 0 at x = 0, → -order·π.
+
+    P(ix) = D(-ix)/D(ix) = conj(D(ix))/D(ix), so arg P = -2 Σ_j arg(ix - r_j) over the roots r_j of
+    D (Re r_j < 0, hence each term is a continuous atan2): monotone decreasing in x.
+    """
+    r = _PADE_ROOTS
+    return float(-2.0 * np.sum(np.arctan2(x - r.imag, -r.real)))
+
+
+def _pade_phase_inverse(target: float) -> float:
+    """x >= 0 with _pade_phase(x) = target, target in (-order·π, 0]."""
+    if target >= 0.0:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while _pade_phase(hi) > target:
+        lo, hi = hi, 2.0 * hi
+        if hi > 1e12:
+            return math.inf
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _pade_phase(mid) > target:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-15 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+def _open_loop(
+    Mn: np.ndarray,
+    Cn: np.ndarray,
+    Kn: np.ndarray,
+    phys: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, b, c) of L0(s): force injected on DOF 0 → interface force out, no delay.
+
+    `_closed_loop(..., 0)` = A + b c; with the delay P(s) on the interface motion the loop
+    closes as F = P(s) L0(s) F, so a closed-loop eigenvalue sits at s = iω iff P(iωτ) L0(iω) = 1.
+    """
+    n = Mn.shape[0]
+    Ap, Bp, Cp, Dp = phys
+    npp = Ap.shape[0]
+    N = 2 * n + npp
+    minv = np.linalg.inv(Mn)
+    A = np.zeros((N, N))
+    A[:n, n : 2 * n] = np.eye(n)
+    A[n : 2 * n, :n] = -minv @ Kn
+    A[n : 2 * n, n : 2 * n] = -minv @ Cn
+    A[2 * n :, 2 * n :] = Ap
+    A[2 * n :, 0] += Bp[:, 0]
+    A[2 * n :, n] += Bp[:, 1]
+    b = np.zeros(N)
+    b[n : 2 * n] = minv[:, 0]
+    c = np.zeros(N)
+    c[2 * n :] = Cp[0]
+    c[0] += Dp[0, 0]
+    c[n] += Dp[0, 1]
+    return A, b, c
+
+
+def _unit_gain_frequencies(A: np.ndarray, b: np.ndarray, c: np.ndarray) -> list[float]:
+    """All ω > 0 with |L0(iω)| = 1, L0 = c (sI - A)⁻¹ b, from one Hamiltonian eigenproblem.
+
+    Bounded-real Hamiltonian [[A, b bᵀ], [-cᵀ c, -Aᵀ]] (γ = 1, D = 0): iω is an eigenvalue iff
+    |L0(iω)| = 1 (Boyd, Balakrishnan & Kabamba 1989). b and c are rescaled to equal norms first
+    (L0 is unchanged). Each candidate is polished by Newton steps on log|L0(iω)|.
+    """
+    nb, nc = float(np.linalg.norm(b)), float(np.linalg.norm(c))
+    if nb == 0.0 or nc == 0.0:
+        return []
+    s = math.sqrt(nc / nb)
+    bs, cs = b * s, c / s
+    N = A.shape[0]
+    H = np.zeros((2 * N, 2 * N))
+    H[:N, :N] = A
+    H[:N, N:] = np.outer(bs, bs)
+    H[N:, :N] = -np.outer(cs, cs)
+    H[N:, N:] = -A.T
+    lam = np.linalg.eigvals(H)
+    scale = max(1.0, float(np.max(np.abs(lam))))
+    out: list[float] = []
+    eye = np.eye(N)
+
+    def log_gain(w: float) -> float:
+        return math.log(abs(complex(c @ np.linalg.solve(1j * w * eye - A, b))))
+
+    for v in lam:
+        if v.imag <= 0.0 or abs(v.real) > 1e-5 * max(abs(v), 1e-3 * scale):
+            continue
+        w = float(v.imag)
+        for _ in range(4):  # Newton on log|L0(iω)| = 0 (central-difference slope)
+            g = log_gain(w)
+            dw = 1e-6 * w
+            slope = (log_gain(w + dw) - log_gain(w - dw)) / (2.0 * dw)
+            if slope == 0.0 or not math.isfinite(slope):
+                break
+            step = -g / slope
+            if abs(step) > 1e-3 * w:
+                break  # not a simple crossing nearby: keep the eigenvalue's ω
+            w += step
+            if abs(step) <= 1e-13 * w:
+                break
+        if abs(log_gain(w)) < 1e-3:
+            out.append(w)
+    return out
+
+
+def _critical_delay_crossings(
+    Mn: np.ndarray,
+    Cn: np.ndarray,
+    Kn: np.ndarray,
+    phys: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+) -> float:
+    """Smallest τ > 0 at which a root of the Padé-delayed loop reaches the imaginary axis."""
+    A, b, c = _open_loop(Mn, Cn, Kn, phys)
+    best = math.inf
+    eye = np.eye(A.shape[0])
+    for w in _unit_gain_frequencies(A, b, c):
+        L = complex(c @ np.linalg.solve(1j * w * eye - A, b))
+        # P(iωτ) = 1/L0(iω): phase -arg L0 (mod 2π), reached first on the branch in (-2π, 0]
+        phi = (-math.atan2(L.imag, L.real)) % (2.0 * math.pi)
+        target = phi - 2.0 * math.pi if phi > 0.0 else 0.0
+        x = _pade_phase_inverse(target)
+        best = min(best, x / w)
+    return best
+
+
+def critical_delay(
+    Mn: np.ndarray,
+    Cn: np.ndarray,
+    Kn: np.ndarray,
+    phys: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+) -> float:
+    """Smallest delay (s) that destabilises the loop; inf if none within the scan (0.5 s).
+
+    The loop is the same Padé-delayed closed loop as `critical_delay_sweep`, whose spectral
+    abscissa it crosses at the same τ: a closed-loop root reaches s = iω exactly where
+    |L0(iω)| = 1 and the Padé phase at ωτ equals -arg L0(iω) (mod 2π); the crossing frequencies
+    come from one Hamiltonian eigenproblem and each τ from inverting the monotone Padé phase.
+    The answer is then confirmed with the eigenvalues of the closed loop itself: stable at τ = 0,
+    at 98 % of τ_cr and on a coarse log grid below it, unstable at 102 % of τ_cr. If any check
+    disagrees (e.g. a root touching the axis without crossing), the sweep decides.
+    """
+    if _max_real(_closed_loop(Mn, Cn, Kn, phys, 0.0)) >= 0.0:
+        return 0.0
+    tau_max = float(TAU_SCAN_S[-1])
+    try:
+        tau = _critical_delay_crossings(Mn, Cn, Kn, phys)
+    except (np.linalg.LinAlgError, ValueError, ZeroDivisionError, OverflowError):
+        return critical_delay_sweep(Mn, Cn, Kn, phys)
+    ok = True
+    top = min(tau, tau_max)
+    checks = [float(t) for t in np.geomspace(float(TAU_SCAN_S[0]), 0.98 * top, 6)]
+    for t in checks:
+        if t > 0.0 and _max_real(_closed_loop(Mn, Cn, Kn, phys, t)) > 0.0:
+            ok = False
+            break
+    if ok and math.isfinite(tau) and tau <= tau_max:
+        ok = _max_real(_closed_loop(Mn, Cn, Kn, phys, 1.02 * tau)) > 0.0
+    if not ok:
+        return critical_delay_sweep(Mn, Cn, Kn, phys)
+    return tau if tau <= tau_max else math.inf
 
 
 def specimen_physical_model() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -201,6 +394,43 @@ def damper_equivalent(
     v = amplitude_m * w * np.cos(w * t)
     coef, *_ = np.linalg.lstsq(np.column_stack([x[keep], v[keep]]), f[keep], rcond=None)
     return float(coef[0]), float(coef[1])
+
+
+@functools.lru_cache(maxsize=256)
+def case1_critical_delay(cb: float) -> float:
+    """τ_cr (s) of case 1 for c_b (N·s/m): numerical base + nominal specimen (cached on c_b).
+
+    The gate's loop model depends on nothing else (the specimen is the nominal 5 % one), so the
+    cache key is exactly its input; an optimizer revisiting a design skips the eigenproblems.
+    """
+    Mn = np.array([[TWO_STORY_BASE_MASS_KG]])
+    Cn = np.array([[float(cb)]])
+    Kn = np.array([[TWO_STORY_KB_N_M]])
+    return critical_delay(Mn, Cn, Kn, specimen_physical_model())
+
+
+@functools.lru_cache(maxsize=1)
+def case2_critical_delay() -> tuple[float, dict[str, tuple[float, float]]]:
+    """(τ_cr s, damper equivalents) of case 2: the worse of the 0 A and I_max linearisations.
+
+    Case 2's loop model is the nominal five-story building with the linearised damper; neither
+    depends on the candidate (η, ω_f act through the controller, not the partition), so it is
+    computed once per process.
+    """
+    b = five_story()
+    worst = math.inf
+    eq: dict[str, tuple[float, float]] = {}
+    for cur in (0.0, I_MAX_A):
+        k_eq, c_eq = damper_equivalent(cur)
+        eq[f"{cur:g}A"] = (k_eq, c_eq)
+        phys = (
+            np.zeros((0, 0)),
+            np.zeros((0, 2)),
+            np.zeros((1, 0)),
+            np.array([[-k_eq, -c_eq]]),
+        )
+        worst = min(worst, critical_delay(b.M, b.C, b.K, phys))
+    return worst, eq
 
 
 def expected_delay_s(
@@ -234,27 +464,11 @@ def check_stability(
         if "cb" not in params:
             return GateDecision(False, "params: case 'two-story' needs 'cb' (N·s/m)", 0.0, {})
         cb = float(params["cb"])
-        Mn = np.array([[TWO_STORY_BASE_MASS_KG]])
-        Cn = np.array([[cb]])
-        Kn = np.array([[TWO_STORY_KB_N_M]])
-        tau_cr = critical_delay(Mn, Cn, Kn, specimen_physical_model())
+        tau_cr = case1_critical_delay(cb)
         design = f"c_b = {cb:g} N·s/m"
         advice = "raise c_b, turn compensation on or re-identify the table"
     elif case == "five-story-mr":
-        b = five_story()
-        worst = math.inf
-        eq: dict[str, list[float]] = {}
-        for cur in (0.0, I_MAX_A):
-            k_eq, c_eq = damper_equivalent(cur)
-            eq[f"{cur:g}A"] = [k_eq, c_eq]
-            phys = (
-                np.zeros((0, 0)),
-                np.zeros((0, 2)),
-                np.zeros((1, 0)),
-                np.array([[-k_eq, -c_eq]]),
-            )
-            worst = min(worst, critical_delay(b.M, b.C, b.K, phys))
-        tau_cr = worst
+        tau_cr, _ = case2_critical_delay()
         design = f"eta = {params.get('eta')}, omega_f = {params.get('omega_f')}"
         advice = "turn compensation on or re-identify the actuator"
     else:

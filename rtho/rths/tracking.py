@@ -36,18 +36,21 @@ def tracking_lag_samples(target: np.ndarray, measured: np.ndarray) -> float:
     # remove the target's linear trend from both signals (ours): a drifting interface displacement
     # would otherwise put the correlation maximum at the end of the lag range
     ramp = np.arange(n, dtype=np.float64)
-    coef = np.polyfit(ramp, xt[:n], 1)
-    xt = xt[:n] - np.polyval(coef, ramp)
-    xm = xm[:n] - np.polyval(coef, ramp)
+    # least-squares line through the target (closed form of polyfit(ramp, xt, 1), ≈ 20x faster)
+    d = ramp - 0.5 * (n - 1)
+    mean_t = float(np.mean(xt[:n]))
+    slope = float(np.dot(d, xt[:n] - mean_t) / np.dot(d, d))
+    trend = slope * d + mean_t
+    xt = xt[:n] - trend
+    xm = xm[:n] - trend
     lags = np.arange(-1, MAX_LAG + 2)
     # covariance over the same target window for every lag (ours): no edge bias between lags.
-    # seg has zero mean, so seg·(other − mean(other)) = seg·other: one matrix-vector product
-    # over the windows of every lag instead of one dot product per lag.
+    # seg has zero mean, so seg·(other − mean(other)) = seg·other; np.correlate ("valid") gives
+    # the dot product of seg with every lagged window of xm in one contiguous pass.
     m = n - (MAX_LAG + 2)
     seg = xt[1 : 1 + m]
     seg = (seg - seg.mean()) / m
-    windows = np.lib.stride_tricks.sliding_window_view(xm, m)[: lags.size]
-    corr = windows @ seg
+    corr = np.correlate(xm[: m + lags.size - 1], seg, "valid")
     inside = slice(1, MAX_LAG + 2)  # lags 0..49
     i_best = 1 + int(np.argmax(corr[inside]))
     c_m, c_0, c_p = corr[i_best - 1], corr[i_best], corr[i_best + 1]

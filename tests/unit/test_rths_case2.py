@@ -84,7 +84,7 @@ def test_perturbed_plant_is_seeded(record: GroundMotion) -> None:
 
 
 def test_actuator_substep_is_converged(record: GroundMotion, monkeypatch) -> None:
-    """The RK4 base substep (1/4096 s, refined by the step-size control) is converged."""
+    """The RK4 base substep (1/2048 s, refined by the step-size control) is converged."""
     import rtho.rths.plants as plants
 
     short = GroundMotion("short", record.dt, record.acc[:500])

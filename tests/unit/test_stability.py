@@ -107,3 +107,53 @@ def test_case2_gate_needs_compensation() -> None:
     assert check_stability("five-story-mr", params, ident, 1024, compensation=True).ok
     off = check_stability("five-story-mr", params, ident, 1024, compensation=False)
     assert not off.ok and off.details["critical_delay_ms"] < 2 * off.details["expected_delay_ms"]
+
+
+def test_fast_critical_delay_matches_the_reference_sweep() -> None:
+    """The crossing-based τ_cr equals the spectral-abscissa sweep's (same Padé loop model)."""
+    from rtho.rths.stability import (
+        critical_delay_sweep,
+        damper_equivalent,
+        specimen_physical_model,
+    )
+    from rtho.structures import TWO_STORY_BASE_MASS_KG, TWO_STORY_KB_N_M, five_story
+
+    phys = specimen_physical_model()
+    for cb in (0.05, 1.0, 4.55, 20.0, 61.4, 201.73, 500.0):
+        args = (
+            np.array([[TWO_STORY_BASE_MASS_KG]]),
+            np.array([[cb]]),
+            np.array([[TWO_STORY_KB_N_M]]),
+            phys,
+        )
+        fast, ref = critical_delay(*args), critical_delay_sweep(*args)
+        assert fast == pytest.approx(ref, rel=1e-9), cb
+    b = five_story()
+    for cur in (0.0, 2.5):
+        k_eq, c_eq = damper_equivalent(cur)
+        phys2 = (np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.array([[-k_eq, -c_eq]]))
+        fast, ref = critical_delay(b.M, b.C, b.K, phys2), critical_delay_sweep(b.M, b.C, b.K, phys2)
+        assert fast == ref or fast == pytest.approx(ref, rel=1e-9), cur
+    # SDOF cases on both sides of the delay-independent stability condition (rths_anchors §4)
+    for m, kn, ke, c in ((1.0, 1.0, 0.8, 0.01), (1.0, 1.0, 0.5, 0.73), (10.0, 5.0, 1.0, 0.155)):
+        sd = (np.zeros((0, 0)), np.zeros((0, 2)), np.zeros((1, 0)), np.array([[-ke, 0.0]]))
+        a = (np.array([[m]]), np.array([[c]]), np.array([[kn]]), sd)
+        fast, ref = critical_delay(*a), critical_delay_sweep(*a)
+        assert fast == ref or fast == pytest.approx(ref, rel=1e-9)
+
+
+def test_gate_cache_keys_on_its_inputs_only() -> None:
+    from rtho.rths.stability import case1_critical_delay
+
+    rig = make_rig("sim-shake-table")
+    ident = identify(rig, 1024, 30.0, seed=0)
+    case1_critical_delay.cache_clear()
+    first = check_stability("two-story", {"cb": 61.4}, ident, 1024)
+    again = check_stability("two-story", {"cb": 61.4}, ident, 1024)
+    assert first.to_dict() == again.to_dict()
+    assert case1_critical_delay.cache_info().hits == 1
+    other = check_stability("two-story", {"cb": 4.55}, ident, 1024)
+    assert other.details["critical_delay_ms"] != first.details["critical_delay_ms"]
+    # the verdict still follows the identification and the compensation flag, never the cache
+    off = check_stability("two-story", {"cb": 61.4}, ident, 1024, compensation=False)
+    assert off.details["expected_delay_ms"] != first.details["expected_delay_ms"]

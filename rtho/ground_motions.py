@@ -22,6 +22,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from fractions import Fraction
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -270,6 +271,17 @@ def _check_filter(fc: float, rate_hz: float) -> None:
         raise ValueError(f"cut-off {fc} Hz must lie in (0, {0.5 * rate_hz}) Hz for {rate_hz} Hz")
 
 
+@lru_cache(maxsize=64)
+def _butter_sos(order: int, fc: float, btype: str, rate_hz: float) -> np.ndarray:
+    return scipy.signal.butter(order, fc, btype=btype, fs=rate_hz, output="sos")
+
+
+def butter_sos(order: int, fc: float, btype: str, rate_hz: float) -> np.ndarray:
+    """Butterworth design as second-order sections (the design is cached: every test reuses
+    the same few; a fresh copy is returned because scipy's filters want a writable array)."""
+    return _butter_sos(order, fc, btype, rate_hz).copy()
+
+
 def highpass(
     acc: np.ndarray,
     rate_hz: float,
@@ -279,7 +291,7 @@ def highpass(
 ) -> np.ndarray:
     """Butterworth high-pass (seed: 2 poles at 0.25 Hz); causal unless zero_phase."""
     _check_filter(fc, rate_hz)
-    sos = scipy.signal.butter(order, fc, btype="highpass", fs=rate_hz, output="sos")
+    sos = butter_sos(order, fc, "highpass", rate_hz)
     x = np.asarray(acc, dtype=np.float64)
     if zero_phase:
         return scipy.signal.sosfiltfilt(sos, x, padlen=min(3 * (2 * len(sos) + 1), x.size - 1))
@@ -289,13 +301,17 @@ def highpass(
 def lowpass(
     acc: np.ndarray, rate_hz: float, fc: float = LOWPASS_FC_HZ, order: int = LOWPASS_ORDER
 ) -> np.ndarray:
-    """Zero-phase Butterworth low-pass (seed: measured accelerations at 20 Hz)."""
+    """Zero-phase Butterworth low-pass (seed: measured accelerations at 20 Hz).
+
+    `acc` is one record or a stack of them (filtered along the last axis).
+    """
     _check_filter(fc, rate_hz)
-    sos = scipy.signal.butter(order, fc, btype="lowpass", fs=rate_hz, output="sos")
+    sos = butter_sos(order, fc, "lowpass", rate_hz)
     x = np.asarray(acc, dtype=np.float64)
-    if x.size < 2:
+    n = x.shape[-1] if x.ndim else 0
+    if n < 2:
         return x.copy()
-    return scipy.signal.sosfiltfilt(sos, x, padlen=min(3 * (2 * len(sos) + 1), x.size - 1))
+    return scipy.signal.sosfiltfilt(sos, x, padlen=min(3 * (2 * len(sos) + 1), n - 1))
 
 
 def process(gm: GroundMotion, scale: float, rate_hz: float) -> np.ndarray:

@@ -51,11 +51,18 @@ def test_metrics(channels: Channels) -> dict[str, Any]:
     if "disp_base" not in channels:
         raise ValueError("channels: missing 'disp_base' (isolation drift)")
     per_acc: dict[str, float] = {}
+    filtered: list[str] = []  # finite channels that get the 20-Hz low-pass, in one call
     for name in acc_names:
         a = np.asarray(channels[name], dtype=np.float64)
         if rate_hz > 2.0 * LOWPASS_FC_HZ and a.size > 1 and np.all(np.isfinite(a)):
-            a = lowpass(a, rate_hz)
-        per_acc[name.removeprefix("acc_")] = _peak(a)
+            filtered.append(name)
+        per_acc[name.removeprefix("acc_")] = _peak(a)  # unfiltered (non-finite → nan)
+    if filtered:
+        stack = lowpass(
+            np.vstack([np.asarray(channels[n], dtype=np.float64) for n in filtered]), rate_hz
+        )
+        for name, row in zip(filtered, stack, strict=True):
+            per_acc[name.removeprefix("acc_")] = _peak(row)
     per_disp = {
         n.removeprefix("disp_"): _peak(channels[n])
         for n in channels.names()

@@ -27,7 +27,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import server
 from server.api import ROUTERS
-from server.api.deps import AppState, RateLimiter
+from server.api.deps import AppState, AuthCache, RateLimiter
 from server.blobs import BlobError, BlobStore
 from server.config import Settings
 from server.db import Database, check_schema
@@ -100,6 +100,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         bus=bus,
         engine=Engine(db, blobs, settings, bus),
         limiter=RateLimiter(settings.rate_limit_per_min),
+        auth_cache=AuthCache(settings.auth_cache_seconds),
     )
 
     @asynccontextmanager

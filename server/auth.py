@@ -79,6 +79,15 @@ def authenticate(session: Session, token: str) -> Principal | None:
     return None
 
 
+def revoke_token(session: Session, token_id: int) -> bool:
+    """Mark a token revoked; False if there is no such token. The secret stays unusable."""
+    tok = session.get(Token, token_id)
+    if tok is None:
+        return False
+    tok.revoked = True
+    return True
+
+
 def list_tokens(session: Session) -> list[dict[str, object]]:
     """Token holders (never the secrets)."""
     rows = session.execute(

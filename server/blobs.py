@@ -33,16 +33,30 @@ class BlobStore:
             raise BlobError(f"not a sha256 hex digest: {sha256!r}")
         return self.root / sha256[:2] / sha256[2:]
 
-    def put(self, data: bytes, expected_sha256: str | None = None) -> str:
-        """Store `data` and return its sha256; refuse if it differs from `expected_sha256`."""
-        digest = hashlib.sha256(data).hexdigest()
-        if expected_sha256 is not None and expected_sha256.lower() != digest:
-            raise BlobError(f"checksum mismatch: got sha256 {digest}, expected {expected_sha256}")
+    def put(
+        self, data: bytes, expected_sha256: str | None = None, *, verified: bool = False
+    ) -> str:
+        """Store `data` and return its sha256; refuse if it differs from `expected_sha256`.
+
+        `verified=True` says the caller has just computed `expected_sha256` from these very
+        bytes (the upload path), so it is not hashed a second time.
+        """
+        if verified and expected_sha256 is not None:
+            digest = expected_sha256.lower()
+        else:
+            digest = hashlib.sha256(data).hexdigest()
+            if expected_sha256 is not None and expected_sha256.lower() != digest:
+                raise BlobError(
+                    f"checksum mismatch: got sha256 {digest}, expected {expected_sha256}"
+                )
         target = self.path(digest)
         if target.exists():
             return digest
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-")
+        try:
+            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-")
+        except FileNotFoundError:  # first blob of this fan-out directory
+            target.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=".tmp-")
         try:
             with os.fdopen(fd, "wb") as handle:
                 handle.write(data)

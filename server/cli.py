@@ -1,4 +1,4 @@
-"""Server commands of the `rtho` console script: `serve`, `db upgrade`, `token create|list`.
+"""Server commands of the `rtho` console script: `serve`, `db upgrade`, `token create|list|revoke`.
 
 `rtho.cli` loads these lazily, so `rtho optimize` never imports FastAPI or SQLAlchemy.
 """
@@ -130,6 +130,36 @@ def token_create(name: str, role: str, database_url: str | None, data_dir: Path 
     finally:
         database.dispose()
     click.echo(secret)
+
+
+@token.command("revoke")
+@click.option(
+    "--id",
+    "token_id",
+    required=True,
+    type=click.IntRange(min=1),
+    help="Token id (see `rtho token list`).",
+)
+@click.option("--database-url", default=None, help=_URL_HELP)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help=_DATA_HELP)
+def token_revoke(token_id: int, database_url: str | None, data_dir: Path | None) -> None:
+    """Revoke a token; running servers refuse it within RTHO_AUTH_CACHE_SECONDS (5 s)."""
+    from server.auth import revoke_token
+    from server.db import Database, check_schema
+
+    settings = _settings(database_url, data_dir)
+    database = Database(settings.url)
+    try:
+        check_schema(database.engine, settings.url)
+        with database.session() as session:
+            found = revoke_token(session, token_id)
+    except RuntimeError as exc:
+        raise click.ClickException(str(exc)) from exc
+    finally:
+        database.dispose()
+    if not found:
+        raise click.ClickException(f"no token with id {token_id} (see `rtho token list`)")
+    click.echo(f"token {token_id} revoked")
 
 
 @token.command("list")

@@ -13,8 +13,10 @@ timeouts) propagate as `httpx.TransportError` so that callers such as the agent 
 
 from __future__ import annotations
 
+import array
 import hashlib
 import json
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -33,13 +35,19 @@ class ApiError(Exception):
 
 
 class JobRecord(BaseModel):
-    """The ground motion a job runs: id, name, sample time (s) and acceleration (m/s²)."""
+    """The ground motion a job runs: id, name, sample time (s), acceleration (m/s², unscaled).
+
+    The claim names the record by id and `sha256` (of its little-endian float64 samples);
+    `RthoClient.claim` fills `acceleration` from GET /api/records/{id}/samples, once per record.
+    """
 
     model_config = ConfigDict(extra="allow")
     id: str
     name: str
     dt: float
-    acceleration: list[float]
+    n_samples: int | None = None
+    sha256: str | None = None
+    acceleration: list[float] = Field(default_factory=list)
 
 
 class Job(BaseModel):
@@ -103,6 +111,7 @@ class RthoClient:
         self._http = httpx.Client(
             base_url=self.base_url, headers=headers, timeout=timeout, transport=transport
         )
+        self._records: dict[tuple[str, str], JobRecord] = {}  # (id, sha256) → record
 
     # -- plumbing -------------------------------------------------------------------------------
 
@@ -250,7 +259,40 @@ class RthoClient:
         response = self._request("POST", f"/api/agents/{agent_id}/claim")
         if response.status_code == 204:
             return None
-        return Job.model_validate(response.json())
+        job = response.json()
+        if not job["record"].get("acceleration"):
+            header = job["record"]
+            record = self.record_samples(header["id"], header["sha256"])
+            job["record"] = record.model_copy(update={"name": header.get("name", record.name)})
+        return Job.model_validate(job)
+
+    def record_samples(self, record_id: str, sha256: str) -> JobRecord:
+        """GET /api/records/{id}/samples, verified against `sha256` and kept for later claims."""
+        key = (record_id, sha256)
+        cached = self._records.get(key)
+        if cached is not None:
+            return cached
+        response = self._request("GET", f"/api/records/{record_id}/samples")
+        body = response.content
+        digest = hashlib.sha256(body).hexdigest()
+        if digest != sha256 or len(body) % 8:
+            raise ApiError(
+                502, f"record {record_id}: samples sha256 {digest} differ from the job's {sha256}"
+            )
+        values = array.array("d")
+        values.frombytes(body)
+        if sys.byteorder == "big":
+            values.byteswap()  # the wire format is little-endian
+        record = JobRecord(
+            id=record_id,
+            name=response.headers.get("x-rtho-name", record_id),
+            dt=float(response.headers["x-rtho-dt"]),
+            n_samples=len(values),
+            sha256=sha256,
+            acceleration=values.tolist(),
+        )
+        self._records[key] = record
+        return record
 
     def heartbeat(self, test_id: int, lease_token: str) -> HeartbeatReply:
         """POST /api/tests/{id}/heartbeat: extend the lease; 409 if the lease was lost."""

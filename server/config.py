@@ -12,6 +12,8 @@
 | RTHO_CORS_ORIGINS         | empty = CORS closed            | comma-separated allowed origins      |
 | RTHO_FRONTEND_DIR         | <repo>/frontend                | static dashboard directory           |
 | RTHO_RECOVER_SECONDS      | 5                              | period of the lease-recovery task    |
+| RTHO_AUTH_CACHE_SECONDS   | 5                              | a verified token is trusted this long|
+|                           |                                | (revocation reaches other processes) |
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ class Settings(BaseModel):
     recover_seconds: float = Field(default=5.0, gt=0)
     sse_heartbeat_seconds: float = Field(default=10.0, gt=0)
     sse_poll_seconds: float = Field(default=1.0, gt=0)
+    # how long a verified token is trusted without asking the database again (0: every
+    # request); a revocation reaches other server processes within this time
+    auth_cache_seconds: float = Field(default=5.0, ge=0)
 
     @property
     def url(self) -> str:
@@ -66,6 +71,7 @@ class Settings(BaseModel):
             "rate_limit_per_min": "RTHO_RATE_LIMIT_PER_MIN",
             "frontend_dir": "RTHO_FRONTEND_DIR",
             "recover_seconds": "RTHO_RECOVER_SECONDS",
+            "auth_cache_seconds": "RTHO_AUTH_CACHE_SECONDS",
         }
         for field, var in mapping.items():
             if env.get(var):

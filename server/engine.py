@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import func, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from rtho.campaign import generation_fits, score_generation, tasks_for_generation
 from rtho.channels import Channels, ChannelsFormatError
@@ -166,6 +166,28 @@ def load_ground_motion(session: Session, record_id: str) -> tuple[str, float, np
     return gm.name, float(gm.dt), np.asarray(gm.acc, dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class RecordSamples:
+    """A record as agents fetch it: header fields and its samples as little-endian float64."""
+
+    id: str
+    name: str
+    dt: float
+    data: bytes  # acceleration in m/s², unscaled, "<f8"
+    sha256: str
+
+    @property
+    def header(self) -> dict[str, Any]:
+        """What a claimed job carries instead of the samples."""
+        return {
+            "id": self.id,
+            "name": self.name,
+            "dt": self.dt,
+            "n_samples": len(self.data) // 8,
+            "sha256": self.sha256,
+        }
+
+
 @dataclass
 class Upload:
     """A verified result upload, ready for the transaction."""
@@ -173,6 +195,7 @@ class Upload:
     meta: dict[str, Any]
     blob: bytes
     metrics: dict[str, Any]
+    sha256: str | None = None  # of `blob`, computed by verify_upload
 
 
 class Engine:
@@ -185,12 +208,21 @@ class Engine:
         self.blobs = blobs
         self.settings = settings
         self.bus = bus or EventBus()
+        # Caches of rows that never change once written, so the claim path does not re-read
+        # them: records (ids are content hashes or catalog ids) and a study's job fields from
+        # its spec (the spec is immutable).
+        self._records: dict[str, RecordSamples] = {}
+        self._study_job_fields: dict[int, dict[str, Any]] = {}
 
     # -- helpers --------------------------------------------------------------------------------
 
     def _lock_study(self, session: Session, study_id: int) -> Study:
+        # spec and optimizer state are large JSON: load them only when a generation advances
         study = session.execute(
-            select(Study).where(Study.id == study_id).with_for_update()
+            select(Study)
+            .where(Study.id == study_id)
+            .options(defer(Study.spec), defer(Study.optimizer_state))
+            .with_for_update()
         ).scalar_one_or_none()
         if study is None:
             raise StudyNotFound(f"study {study_id} not found")
@@ -421,21 +453,26 @@ class Engine:
             return metrics, f"test {test.id}: the measured channels give no finite peak"
         return metrics, None
 
+    @staticmethod
+    def _generation_finished(session: Session, study: Study) -> bool:
+        """Whether every test of the study's current generation is done or failed."""
+        unfinished = session.execute(
+            select(TestJob.id)
+            .where(
+                TestJob.study_id == study.id,
+                TestJob.generation == study.generation,
+                TestJob.status.not_in((queue.DONE, queue.FAILED)),
+            )
+            .limit(1)
+        ).first()
+        return unfinished is None
+
     def _advance(self, session: Session, study: Study) -> bool:
         """Score and tell the current generation if all its tests are finished."""
         if study.status not in ("running", "pausing", "paused"):
             return False
         gen = study.generation
-        unfinished = session.execute(
-            select(func.count())
-            .select_from(TestJob)
-            .where(
-                TestJob.study_id == study.id,
-                TestJob.generation == gen,
-                TestJob.status.not_in((queue.DONE, queue.FAILED)),
-            )
-        ).scalar_one()
-        if unfinished:
+        if not self._generation_finished(session, study):
             return False
         candidates = list(
             session.execute(
@@ -485,9 +522,12 @@ class Engine:
 
     def _reconcile_locked(self, session: Session, study: Study) -> None:
         """Advance then settle; an error while advancing fails the study, never the upload."""
+        advancing = study.status in ("running", "pausing", "paused")
         try:
-            with session.begin_nested():
-                self._advance(session, study)
+            # the savepoint only when there is something to advance (most uploads: not)
+            if advancing and self._generation_finished(session, study):
+                with session.begin_nested():
+                    self._advance(session, study)
         except Exception as exc:  # scoring / optimizer / blob errors: record and stop the study
             log.exception("study %s: advancing generation %s failed", study.id, study.generation)
             session.refresh(study)
@@ -568,57 +608,106 @@ class Engine:
         self.bus.notify()
         return agent_id
 
+    def record_samples(self, record_id: str, session: Session | None = None) -> RecordSamples:
+        """A record's samples and checksum (cached: records never change once stored)."""
+        cached = self._records.get(record_id)
+        if cached is not None:
+            return cached
+        if session is None:
+            with self.db.read_session() as own:
+                return self.record_samples(record_id, own)
+        name, dt, acc = load_ground_motion(session, record_id)
+        data = np.ascontiguousarray(acc, dtype="<f8").tobytes()
+        import hashlib
+
+        samples = RecordSamples(record_id, name, float(dt), data, hashlib.sha256(data).hexdigest())
+        self._records[record_id] = samples
+        return samples
+
+    @staticmethod
+    def _study_of(session: Session, test_id: int) -> int:
+        """The study id of a test (to take the study lock first), or NotFound."""
+        study_id = session.execute(select(TestJob.study_id).where(TestJob.id == test_id)).scalar()
+        if study_id is None:
+            raise queue.NotFound(f"test {test_id} not found")
+        return int(study_id)
+
+    @staticmethod
+    def _agent_owner(session: Session, agent_id: int) -> int | None:
+        """The user id of the token that registered the agent (it may change on re-register)."""
+        return session.execute(select(Agent.user_id).where(Agent.id == agent_id)).scalar()
+
+    def _job_fields(self, session: Session, study_id: int) -> dict[str, Any]:
+        """The fields of a study's jobs that come from its (immutable) spec."""
+        known = self._study_job_fields.get(study_id)
+        if known is None:
+            row = session.execute(
+                select(Study.case, Study.mode, Study.spec).where(Study.id == study_id)
+            ).one()
+            known = {
+                "case": row.case,
+                "mode": row.mode,
+                "rate_hz": int(row.spec.get("rate_hz", 1024)),
+                "options": dict(row.spec.get("options") or {}),
+            }
+            self._study_job_fields[study_id] = known
+        return known
+
     def claim(self, agent_id: int, user_id: int | None = None) -> dict[str, Any] | None:
-        """Hand the agent its next job (the payload of docs/ARCHITECTURE.md), or None."""
+        """Hand the agent its next job (the payload of docs/ARCHITECTURE.md), or None.
+
+        The job names its record by id and sha256; agents fetch the samples once from
+        GET /api/records/{id}/samples and keep them (server.client does).
+        """
         with self.db.session() as session:
-            agent = session.get(Agent, agent_id)
+            # the agent's heartbeat and its owner and rig kind in one statement
+            agent = session.execute(
+                update(Agent)
+                .where(Agent.id == agent_id)
+                .values(last_heartbeat_at=utcnow())
+                .returning(Agent.user_id, Agent.rig_kind),
+                execution_options={"synchronize_session": False},
+            ).first()
             if agent is None:
                 raise queue.NotFound(f"agent {agent_id} not found; register first")
-            if user_id is not None and agent.user_id not in (None, user_id):
+            owner, rig_kind = agent
+            if user_id is not None and owner not in (None, user_id):
                 raise queue.NotYours(f"agent {agent_id} belongs to another token")
             claimed = queue.claim(
                 session,
                 agent_id,
-                agent.rig_kind,
+                rig_kind,
                 self.settings.lease_seconds,
                 postgres=not self.db.sqlite,
             )
             if claimed is None:
                 return None
-            test = session.get(TestJob, claimed.test_id)
-            assert test is not None
-            study = session.get(Study, test.study_id)
-            assert study is not None
-            name, dt, acc = load_ground_motion(session, test.record_id)
+            fields = self._job_fields(session, claimed.study_id)
+            record = self.record_samples(claimed.record_id, session)
             emit(
                 session,
                 "test.claimed",
-                study.id,
-                {"test_id": test.id, "agent_id": agent_id, "attempt": claimed.attempt},
+                claimed.study_id,
+                {"test_id": claimed.test_id, "agent_id": agent_id, "attempt": claimed.attempt},
             )
             job = {
-                "test_id": test.id,
+                "test_id": claimed.test_id,
                 "lease_token": claimed.lease_token,
                 "lease_seconds": self.settings.lease_seconds,
                 "lease_expires_at": claimed.lease_expires_at.isoformat(),
-                "study_id": study.id,
-                "case": study.case,
-                "mode": study.mode,
-                "rig_kind": test.rig_kind,
-                "params": dict(test.params),
-                "record": {
-                    "id": test.record_id,
-                    "name": name,
-                    "dt": dt,
-                    "acceleration": acc.tolist(),
-                },
-                "scale": test.scale,
-                "rate_hz": int(study.spec.get("rate_hz", 1024)),
-                "seed": int(test.seed),
-                "options": dict(study.spec.get("options") or {}),
-                "generation": test.generation,
-                "candidate_index": test.candidate_index,
-                "record_index": test.record_index,
+                "study_id": claimed.study_id,
+                "case": fields["case"],
+                "mode": fields["mode"],
+                "rig_kind": rig_kind,
+                "params": claimed.params,
+                "record": record.header,
+                "scale": claimed.scale,
+                "rate_hz": fields["rate_hz"],
+                "seed": claimed.seed,
+                "options": dict(fields["options"]),
+                "generation": claimed.generation,
+                "candidate_index": claimed.candidate_index,
+                "record_index": claimed.record_index,
                 "attempt": claimed.attempt,
             }
         self.bus.notify()
@@ -635,8 +724,8 @@ class Engine:
         """
         if user_id is None or test.agent_id is None:
             return
-        agent = session.get(Agent, test.agent_id)
-        if agent is not None and agent.user_id not in (None, user_id):
+        owner = self._agent_owner(session, test.agent_id)
+        if owner not in (None, user_id):
             if test.lease_token != lease_token:
                 raise queue.LeaseError(
                     f"lease token is no longer current: test {test.id} was re-claimed"
@@ -671,8 +760,7 @@ class Engine:
     ) -> dict[str, Any]:
         """The agent stopped a test before the end: re-queue it whole (or cancel on stop)."""
         with self.db.session() as session:
-            peek = queue.get_test(session, test_id)
-            study = self._lock_study(session, peek.study_id)
+            study = self._lock_study(session, self._study_of(session, test_id))
             test = queue.get_test(session, test_id, for_update=True)
             self._owned(session, test, user_id, lease_token)
             requested = study.status == "stopping" or (
@@ -721,7 +809,7 @@ class Engine:
                 metrics = json_safe(test_metrics(channels))
             except (ChannelsFormatError, ValueError, KeyError) as exc:
                 raise queue.BadResult(f"channels: {exc}") from exc
-        return Upload(meta=meta, blob=blob, metrics=metrics)
+        return Upload(meta=meta, blob=blob, metrics=metrics, sha256=digest)
 
     def upload_result(
         self, test_id: int, upload: Upload, user_id: int | None = None
@@ -732,17 +820,18 @@ class Engine:
             out = self.interrupted(test_id, str(upload.meta["lease_token"]), reason, user_id)
             return {**out, "duplicate": False}
         with self.db.session() as session:
-            peek = queue.get_test(session, test_id)
-            study = self._lock_study(session, peek.study_id)
+            study = self._lock_study(session, self._study_of(session, test_id))
             test = queue.get_test(session, test_id, for_update=True)
             self._owned(session, test, user_id, str(upload.meta.get("lease_token") or ""))
+            verified = upload.sha256 is not None
             accepted = queue.accept_result(
                 session,
                 test,
                 upload.meta,
                 upload.blob,
-                lambda data, sha: self.blobs.put(data, sha),
+                lambda data, sha: self.blobs.put(data, sha, verified=verified),
                 upload.metrics,
+                digest=upload.sha256,
             )
             if not accepted.duplicate:
                 emit(

@@ -16,7 +16,7 @@ import time
 from collections.abc import AsyncIterator
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -26,11 +26,14 @@ from server.models import Event, utcnow
 
 def emit(
     session: Session, kind: str, study_id: int | None = None, payload: dict[str, Any] | None = None
-) -> Event:
-    """Append one event to the log (committed with the caller's transaction)."""
-    event = Event(time=utcnow(), study_id=study_id, kind=kind, payload=payload or {})
-    session.add(event)
-    return event
+) -> None:
+    """Append one event to the log (committed with the caller's transaction).
+
+    One INSERT statement, not a unit-of-work object: it is on every claim and upload.
+    """
+    session.execute(
+        insert(Event).values(time=utcnow(), study_id=study_id, kind=kind, payload=payload or {})
+    )
 
 
 def event_dict(event: Event) -> dict[str, Any]:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import insert, select, update
 from sqlalchemy.orm import Session
 
 from server.models import Agent, Result, Study, TestJob, utcnow
@@ -73,18 +73,29 @@ class BadResult(QueueError):
 
 @dataclass(frozen=True)
 class Claimed:
-    """A freshly claimed test row and its lease."""
+    """A freshly claimed test row and its lease (the row's job fields come back with it)."""
 
     test_id: int
     lease_token: str
     lease_expires_at: datetime
     attempt: int
+    study_id: int
+    params: dict[str, Any]
+    record_id: str
+    scale: float
+    seed: int
+    generation: int
+    candidate_index: int
+    record_index: int
 
 
 def claim(
     session: Session, agent_id: int, rig_kind: str, lease_seconds: float, postgres: bool
 ) -> Claimed | None:
-    """Atomically claim the oldest queued test of `rig_kind` in a running study (or None)."""
+    """Atomically claim the oldest queued test of `rig_kind` in a running study (or None).
+
+    The caller checked the agent (server.engine.Engine.claim also records its heartbeat).
+    """
     now = utcnow()
     token = secrets.token_urlsafe(24)
     expires = now + timedelta(seconds=lease_seconds)
@@ -108,12 +119,36 @@ def claim(
         stmt = update(TestJob).where(TestJob.id == candidate.c.id)
     else:
         stmt = update(TestJob).where(TestJob.id == pick.scalar_subquery(), TestJob.status == QUEUED)
-    stmt = stmt.values(**values).returning(TestJob.id, TestJob.attempts)
+    # the job's fields come back with the claim: one statement, no second read of the row
+    stmt = stmt.values(**values).returning(
+        TestJob.id,
+        TestJob.attempts,
+        TestJob.study_id,
+        TestJob.params,
+        TestJob.record_id,
+        TestJob.scale,
+        TestJob.seed,
+        TestJob.generation,
+        TestJob.candidate_index,
+        TestJob.record_index,
+    )
     row = session.execute(stmt, execution_options={"synchronize_session": False}).first()
-    session.execute(update(Agent).where(Agent.id == agent_id).values(last_heartbeat_at=now))
     if row is None:
         return None
-    return Claimed(test_id=row[0], lease_token=token, lease_expires_at=expires, attempt=row[1])
+    return Claimed(
+        test_id=row[0],
+        lease_token=token,
+        lease_expires_at=expires,
+        attempt=row[1],
+        study_id=row[2],
+        params=dict(row[3]),
+        record_id=row[4],
+        scale=float(row[5]),
+        seed=int(row[6]),
+        generation=row[7],
+        candidate_index=row[8],
+        record_index=row[9],
+    )
 
 
 def get_test(session: Session, test_id: int, for_update: bool = False) -> TestJob:
@@ -190,14 +225,16 @@ def accept_result(
     blob: bytes,
     store_blob: Any,
     metrics: dict[str, Any],
+    digest: str | None = None,
 ) -> Accepted:
     """Record the result of `test` (held with meta["lease_token"]), exactly once.
 
     `store_blob(bytes, sha256) -> sha256` writes the channels; `metrics` are the server's own,
-    recomputed from the channels.
+    recomputed from the channels; `digest` is the blob's sha256 when the caller already
+    computed it from these very bytes.
     """
     token = str(meta.get("lease_token") or "")
-    digest = hashlib.sha256(blob).hexdigest()
+    digest = digest or hashlib.sha256(blob).hexdigest()
     if test.status == DONE:
         prior = session.execute(select(Result).where(Result.test_id == test.id)).scalar_one()
         if prior.lease_token == token and test.result_sha256 == digest:
@@ -208,8 +245,8 @@ def accept_result(
     _check_lease(test, token, allow_requeued=True)
     sha = store_blob(blob, digest)
     now = utcnow()
-    session.add(
-        Result(
+    session.execute(  # one INSERT (the hot path): no unit-of-work object
+        insert(Result).values(
             test_id=test.id,
             lease_token=token,
             status=str(meta.get("status") or "completed"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 from collections import deque
@@ -45,6 +46,48 @@ class RateLimiter:
         return None
 
 
+class AuthCache:
+    """Verified tokens for `ttl_seconds` (in-process), so hot agent requests skip the lookup.
+
+    Keyed by the token's sha256, never the token itself. Only successful lookups are kept;
+    `clear()` (on revocation through this process) drops them at once, and other server
+    processes stop accepting a revoked token within `ttl_seconds`.
+    """
+
+    def __init__(self, ttl_seconds: float) -> None:
+        self.ttl = ttl_seconds
+        self._lock = threading.Lock()
+        self._known: dict[str, tuple[float, Principal]] = {}
+
+    @staticmethod
+    def _key(token: str) -> str:
+        return hashlib.sha256(token.encode()).hexdigest()
+
+    def get(self, token: str) -> Principal | None:
+        """The cached principal of `token`, if verified less than `ttl` ago."""
+        if self.ttl <= 0:
+            return None
+        hit = self._known.get(self._key(token))
+        if hit is None or time.monotonic() - hit[0] > self.ttl:
+            return None
+        return hit[1]
+
+    def put(self, token: str, principal: Principal) -> None:
+        """Remember a verified token."""
+        if self.ttl <= 0:
+            return
+        now = time.monotonic()
+        with self._lock:
+            if len(self._known) > 10_000:  # bounded: drop the expired ones
+                self._known = {k: v for k, v in self._known.items() if now - v[0] <= self.ttl}
+            self._known[self._key(token)] = (now, principal)
+
+    def clear(self) -> None:
+        """Forget every cached token (after a revocation)."""
+        with self._lock:
+            self._known.clear()
+
+
 @dataclass
 class AppState:
     """Everything a request needs; one per app (no module-level globals)."""
@@ -55,6 +98,7 @@ class AppState:
     bus: EventBus
     engine: Engine
     limiter: RateLimiter
+    auth_cache: AuthCache = field(default_factory=lambda: AuthCache(0.0))
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -84,8 +128,12 @@ def require(role: str) -> Callable[..., Principal]:
                 "missing bearer token (Authorization: Bearer <token>)",
                 headers={"WWW-Authenticate": "Bearer"},
             )
-        with state.db.read_session() as session:
-            principal = authenticate(session, token)
+        principal = state.auth_cache.get(token)
+        if principal is None:
+            with state.db.read_session() as session:
+                principal = authenticate(session, token)
+            if principal is not None:
+                state.auth_cache.put(token, principal)
         if principal is None:
             raise HTTPException(
                 401, "invalid or revoked token", headers={"WWW-Authenticate": "Bearer"}

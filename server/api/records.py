@@ -9,11 +9,12 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, File, Form, HTTPException, UploadFile
+from fastapi.responses import Response
 from sqlalchemy import select
 
 from rtho.catalog import catalog_entries, catalog_ids, load_record
 from rtho.ground_motions import RecordFormatError, read_record
-from server.api.deps import Operator, State, Viewer, field_error
+from server.api.deps import Operator, State, Viewer, ViewerOrAgent, field_error
 from server.events import emit
 from server.models import Record, utcnow
 
@@ -78,6 +79,34 @@ def get_record(record_id: str, *, preview: bool = False, _: Viewer, state: State
         gm = load_record(record_id)
         out["preview"] = _preview(float(gm.dt), np.asarray(gm.acc, dtype=np.float64))
     return out
+
+
+@router.get(
+    "/{record_id}/samples",
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+def get_samples(record_id: str, _: ViewerOrAgent, state: State) -> Response:
+    """The whole unscaled acceleration (m/s²) as little-endian float64 bytes.
+
+    Headers: `X-RTHO-SHA256` (of the body; the claimed job carries the same), `X-RTHO-DT` (s),
+    `X-RTHO-NAME`. Records never change once stored, so agents fetch each once and keep it.
+    """
+    if record_id not in catalog_ids():
+        with state.db.read_session() as session:
+            if session.get(Record, record_id) is None:
+                raise HTTPException(404, f"record {record_id!r} not found (catalog or uploads)")
+    samples = state.engine.record_samples(record_id)
+    return Response(
+        content=samples.data,
+        media_type="application/octet-stream",
+        headers={
+            "X-RTHO-SHA256": samples.sha256,
+            "X-RTHO-DT": repr(samples.dt),
+            "X-RTHO-NAME": samples.name.encode("ascii", "replace").decode(),
+            "Cache-Control": "public, max-age=31536000, immutable",
+        },
+    )
 
 
 @router.post("", status_code=201)

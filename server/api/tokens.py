@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from fastapi import APIRouter
+from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, Field
 
 import server
-from server.api.deps import Admin, State, ViewerOrAgent
-from server.auth import create_token, list_tokens
+from server.api.deps import Admin, DbId, State, ViewerOrAgent
+from server.auth import create_token, list_tokens, revoke_token
 
 router = APIRouter(prefix="/api", tags=["auth"])
 
@@ -46,3 +46,14 @@ def tokens(_: Admin, state: State) -> list[dict[str, Any]]:
     """Token holders (never the secrets)."""
     with state.db.read_session() as session:
         return list_tokens(session)
+
+
+@router.post("/tokens/{token_id}/revoke")
+def revoke(token_id: DbId, _: Admin, state: State) -> dict[str, Any]:
+    """Revoke a token: this server refuses it at once, other server processes within
+    RTHO_AUTH_CACHE_SECONDS."""
+    with state.db.session() as session:
+        if not revoke_token(session, token_id):
+            raise HTTPException(404, f"token {token_id} not found")
+    state.auth_cache.clear()
+    return {"id": token_id, "revoked": True}

@@ -18,10 +18,9 @@ import pytest
 from harness import PG_URL, Lab, close_lab, make_lab
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
+from support.live import role_tokens, test_settings
 
-from server.auth import create_token
 from server.config import Settings
-from server.db import Database, upgrade
 
 _BACKENDS = [pytest.param("sqlite", id="sqlite")]
 if PG_URL:
@@ -100,27 +99,10 @@ def pg_lab(tmp_path: Path, pg_url: str) -> Iterator[Lab]:
 @pytest.fixture
 def settings(database_url: str, tmp_path: Path) -> Settings:
     """Settings for a migrated test database (no rate limit, quick lease recovery)."""
-    upgrade(database_url)
-    return Settings(
-        data_dir=tmp_path / "data",
-        database_url=database_url,
-        rate_limit_per_min=0,
-        recover_seconds=0.2,
-        sse_heartbeat_seconds=0.5,
-        sse_poll_seconds=0.1,
-        frontend_dir=tmp_path / "frontend",
-    )
+    return test_settings(database_url, tmp_path)
 
 
 @pytest.fixture
 def tokens(settings: Settings) -> dict[str, str]:
     """One token per role."""
-    db = Database(settings.url)
-    try:
-        with db.session() as session:
-            return {
-                role: create_token(session, f"faults-{role}", role)
-                for role in ("viewer", "operator", "admin", "agent")
-            }
-    finally:
-        db.dispose()
+    return role_tokens(settings, "faults")

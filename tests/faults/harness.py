@@ -29,6 +29,7 @@ from typing import Any
 import httpx
 import numpy as np
 from sqlalchemy import func, select
+from support.live import free_port
 
 from rtho.campaign import CampaignResult, TestTask, run_campaign
 from rtho.ground_motions import GroundMotion, read_record
@@ -42,13 +43,6 @@ RATE_HZ = 512  # our choice: a low loop rate keeps each numerical test short
 RECORD_S = 2.0  # duration of the uploaded test record, s (a paced test lasts this long)
 SCALE = 0.5
 PG_URL = os.environ.get("RTHO_TEST_DATABASE_URL")
-
-
-def free_port() -> int:
-    """A free loopback TCP port."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def wait_for(cond: Callable[[], Any], timeout: float, what: str, every: float = 0.2) -> Any:
@@ -484,34 +478,3 @@ def close_lab(lab: Lab) -> None:
         proc.kill9()
     lab.op.close()
     lab.server.stop()
-
-
-class LiveServer:
-    """A real uvicorn server for an app object, in a thread of the test process."""
-
-    def __init__(self, app: Any) -> None:
-        import uvicorn
-
-        self.port = free_port()
-        config = uvicorn.Config(
-            app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
-        )
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + 20
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.02)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=20)

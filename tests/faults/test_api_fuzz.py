@@ -24,12 +24,13 @@ from typing import Any
 import httpx
 import pytest
 import schemathesis
-from harness import LiveServer, record_csv
+from harness import record_csv
 from hypothesis import HealthCheck, Phase, given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
+from support.live import LiveServer
 
 from server.app import create_app
 from server.config import Settings

@@ -29,7 +29,8 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from harness import LiveServer, record_csv
+from harness import record_csv
+from support.live import LiveServer
 
 from rtho.channels import Channels
 from rtho.ground_motions import GroundMotion
@@ -78,7 +79,13 @@ def _claim(client: TestClient, tokens: dict[str, str]) -> dict[str, Any]:
     ).json()["agent_id"]
     job = client.post(f"/api/agents/{agent}/claim", headers=_h(tokens["agent"]))
     assert job.status_code == 200, job.text
-    return dict(job.json())
+    data = dict(job.json())
+    rec = data["record"]  # the job names the record; its samples come once, by id
+    samples = client.get(f"/api/records/{rec['id']}/samples", headers=_h(tokens["agent"]))
+    assert samples.status_code == 200, samples.text
+    assert hashlib.sha256(samples.content).hexdigest() == rec["sha256"]
+    rec["acceleration"] = np.frombuffer(samples.content, dtype="<f8")
+    return data
 
 
 def _good_npz(job: dict[str, Any]) -> bytes:

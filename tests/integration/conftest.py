@@ -8,9 +8,6 @@ URL) that is dropped afterwards, so tests never touch `public` and runs can shar
 from __future__ import annotations
 
 import os
-import socket
-import threading
-import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,11 +17,10 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
+from support.live import role_tokens, test_settings
 
 from rtho.channels import Channels
-from server.auth import create_token
 from server.config import Settings
-from server.db import Database, upgrade
 
 PG_URL = os.environ.get("RTHO_TEST_DATABASE_URL")
 _BACKENDS = [pytest.param("sqlite", id="sqlite")]
@@ -55,30 +51,13 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str
 @pytest.fixture
 def settings(database_url: str, tmp_path: Path) -> Settings:
     """Settings for a migrated test database (no rate limit, quick lease recovery)."""
-    upgrade(database_url)
-    return Settings(
-        data_dir=tmp_path / "data",
-        database_url=database_url,
-        rate_limit_per_min=0,
-        recover_seconds=0.2,
-        sse_heartbeat_seconds=0.5,
-        sse_poll_seconds=0.1,
-        frontend_dir=tmp_path / "frontend",
-    )
+    return test_settings(database_url, tmp_path)
 
 
 @pytest.fixture
 def tokens(settings: Settings) -> dict[str, str]:
     """One token per role."""
-    db = Database(settings.url)
-    try:
-        with db.session() as session:
-            return {
-                role: create_token(session, f"test-{role}", role)
-                for role in ("viewer", "operator", "admin", "agent")
-            }
-    finally:
-        db.dispose()
+    return role_tokens(settings, "test")
 
 
 def fake_channels(params: dict[str, float], seed: int = 0, n: int = 64) -> Channels:
@@ -91,39 +70,6 @@ def fake_channels(params: dict[str, float], seed: int = 0, n: int = 64) -> Chann
     ch.add("acc_floor1", np.sin(2 * np.pi * t) * (2.0 + ((value - 50.0) / 50.0) ** 2), "m/s^2")
     ch.add("disp_base", np.sin(2 * np.pi * t) * 0.001 * (1 + seed % 3), "m")
     return ch
-
-
-class LiveServer:
-    """A real uvicorn server in a thread (start / stop; a new app may reuse the port)."""
-
-    def __init__(self, app: Any) -> None:
-        import uvicorn
-
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            self.port = sock.getsockname()[1]
-        config = uvicorn.Config(
-            app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"
-        )
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + 20
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.02)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=20)
 
 
 @pytest.fixture

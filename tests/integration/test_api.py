@@ -19,6 +19,7 @@ import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from support.live import LiveServer
 
 from rtho.campaign import TestTask, run_campaign
 from rtho.catalog import load_record
@@ -88,6 +89,8 @@ def test_role_matrix(client: TestClient, tokens: dict[str, str]) -> None:
         ("GET", f"/api/tests/{test_id}/channels", {}, "viewer"),
         ("GET", "/api/records", {}, "viewer"),
         ("GET", "/api/records/LA02-standin", {}, "viewer"),
+        ("GET", "/api/records/LA02-standin/samples", {}, "viewer_or_agent"),
+        ("POST", "/api/tokens/99999/revoke", {}, "admin"),
         (
             "POST",
             "/api/records",
@@ -126,6 +129,29 @@ def test_role_matrix(client: TestClient, tokens: dict[str, str]) -> None:
             else:
                 assert response.status_code == 403, (role, method, path, response.status_code)
     assert client.get("/api/health").json()["status"] == "ok"
+
+
+def test_revoked_token_is_refused(settings: Settings, tokens: dict[str, str]) -> None:
+    """Revocation: refused at once by the server that revoked it, by others within the TTL."""
+    admin = _h(tokens["admin"])
+    other_settings = settings.model_copy(update={"auth_cache_seconds": 0.3})
+    with TestClient(create_app(settings)) as one, TestClient(create_app(other_settings)) as two:
+        made = one.post("/api/tokens", json={"name": "leaver", "role": "viewer"}, headers=admin)
+        secret = made.json()["token"]
+        token_id = next(
+            t["id"] for t in one.get("/api/tokens", headers=admin).json() if t["name"] == "leaver"
+        )
+        for app in (one, two):  # both servers have now verified (and cached) it
+            assert app.get("/api/me", headers=_h(secret)).status_code == 200
+        r = one.post(f"/api/tokens/{token_id}/revoke", headers=admin)
+        assert r.status_code == 200 and r.json() == {"id": token_id, "revoked": True}
+        assert one.get("/api/me", headers=_h(secret)).status_code == 401
+        time.sleep(0.4)
+        assert two.get("/api/me", headers=_h(secret)).status_code == 401
+        listed = {t["id"]: t for t in one.get("/api/tokens", headers=admin).json()}
+        assert listed[token_id]["revoked"] is True
+        missing = one.post("/api/tokens/99999/revoke", headers=admin)
+        assert missing.status_code == 404 and "99999" in missing.json()["detail"]
 
 
 def test_rate_limit_answers_429(settings: Settings, tokens: dict[str, str]) -> None:
@@ -263,6 +289,52 @@ def _run_job(client: RthoClient, job: Job) -> None:
     out = client.upload_result(job.test_id, meta, blob)
     assert out["duplicate"] is False
     assert client.upload_result(job.test_id, meta, blob)["duplicate"] is True
+
+
+def test_record_samples_by_reference(client: TestClient, tokens: dict[str, str]) -> None:
+    """Jobs name their record by id + sha256; the samples come once from /samples."""
+    t = np.arange(0, 2, 0.01)
+    body = "\n".join(f"{ti:.2f},{0.2 * np.sin(3 * ti):.6f}" for ti in t).encode()
+    up = client.post(
+        "/api/records", files={"file": ("q.csv", body)}, headers=_h(tokens["operator"])
+    ).json()
+    for role in ("viewer", "agent"):
+        r = client.get(f"/api/records/{up['id']}/samples", headers=_h(tokens[role]))
+        assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+        acc = np.frombuffer(r.content, dtype="<f8")
+        assert acc.size == t.size and np.allclose(acc, 0.2 * np.sin(3 * t), atol=1e-6)
+        assert r.headers["x-rtho-sha256"] == hashlib.sha256(r.content).hexdigest()
+        assert float(r.headers["x-rtho-dt"]) == pytest.approx(0.01)
+    catalog = client.get("/api/records/LA02-standin/samples", headers=_h(tokens["viewer"]))
+    assert catalog.status_code == 200 and len(catalog.content) > 800
+    missing = client.get("/api/records/nope/samples", headers=_h(tokens["viewer"]))
+    assert missing.status_code == 404 and "nope" in missing.json()["detail"]
+    assert client.get(f"/api/records/{up['id']}/samples").status_code == 401
+
+    # the typed client fetches a record's samples once, checks them and keeps them
+    client.post("/api/studies", json=_spec_data(), headers=_h(tokens["operator"]))
+    fetched: list[str] = []
+
+    class Counting(httpx.BaseTransport):
+        def __init__(self, inner: httpx.BaseTransport) -> None:
+            self.inner = inner
+
+        def handle_request(self, request: httpx.Request) -> httpx.Response:
+            if request.url.path.endswith("/samples"):
+                fetched.append(request.url.path)
+            return self.inner.handle_request(request)
+
+    transport = Counting(client._transport)  # the TestClient's in-process transport
+    with RthoClient("http://testserver", tokens["agent"], transport=transport) as agent:
+        agent_id = agent.register_agent("cache-check", "numerical")
+        jobs = [agent.claim(agent_id) for _ in range(3)]
+    assert all(j is not None for j in jobs)
+    assert fetched == ["/api/records/LA02-standin/samples"]
+    first = jobs[0]
+    assert first is not None and len(first.record.acceleration) == first.record.n_samples
+    assert np.array_equal(
+        np.asarray(first.record.acceleration), np.frombuffer(catalog.content, dtype="<f8")
+    )
 
 
 def _agent_loop(url: str, token: str, until: Callable[[int], bool], name: str = "rig") -> int:
@@ -403,8 +475,6 @@ class LiveServerFactory:
     """A LiveServer around a fresh app for `settings` (context manager)."""
 
     def __init__(self, settings: Settings) -> None:
-        from conftest import LiveServer  # the integration conftest, on sys.path under pytest
-
         self.live = LiveServer(create_app(settings))
 
     def __enter__(self) -> Any:

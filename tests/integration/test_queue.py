@@ -135,7 +135,11 @@ def test_only_matching_rig_kind_and_running_study(engine: Engine) -> None:
     engine.resume(study_id)
     job = engine.claim(agent)
     assert job is not None and job["rig_kind"] == "numerical"
-    assert job["record"]["id"] == "LA02-standin" and len(job["record"]["acceleration"]) > 100
+    record = job["record"]
+    assert record["id"] == "LA02-standin" and "acceleration" not in record  # by reference
+    samples = engine.record_samples("LA02-standin")
+    assert record["sha256"] == hashlib.sha256(samples.data).hexdigest()
+    assert record["n_samples"] == len(samples.data) // 8 > 100
 
 
 def test_lease_expiry_requeues_and_stale_tokens_are_refused(settings: Settings) -> None:

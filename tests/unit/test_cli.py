@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from click.testing import CliRunner
 
@@ -35,3 +37,23 @@ def test_every_subcommand_has_help(name: str) -> None:
 def test_unknown_command_fails() -> None:
     result = CliRunner().invoke(main, ["no-such-command"])
     assert result.exit_code != 0
+
+
+def test_token_create_list_revoke(tmp_path: Path) -> None:
+    """`rtho token create|list|revoke` on a fresh SQLite database."""
+    runner = CliRunner()
+    url = f"sqlite:///{tmp_path}/cli.db"
+    assert runner.invoke(main, ["db", "upgrade", "--database-url", url]).exit_code == 0
+    made = runner.invoke(
+        main, ["token", "create", "--name", "rig-1", "--role", "agent", "--database-url", url]
+    )
+    assert made.exit_code == 0 and made.output.startswith("rtho_"), made.output
+    listed = runner.invoke(main, ["token", "list", "--database-url", url])
+    assert "rig-1" in listed.output and "revoked" not in listed.output
+    revoked = runner.invoke(main, ["token", "revoke", "--id", "1", "--database-url", url])
+    assert revoked.exit_code == 0 and "revoked" in revoked.output
+    assert "(revoked)" in runner.invoke(main, ["token", "list", "--database-url", url]).output
+    missing = runner.invoke(main, ["token", "revoke", "--id", "42", "--database-url", url])
+    assert missing.exit_code != 0 and "no token with id 42" in missing.output
+    bad = runner.invoke(main, ["token", "revoke", "--id", "0", "--database-url", url])
+    assert bad.exit_code == 2 and "--id" in bad.output

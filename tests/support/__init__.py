@@ -1,0 +1,1 @@
+"""Helpers shared by the test suites (on sys.path through pytest's `pythonpath = ["tests"]`)."""

@@ -16,6 +16,7 @@ import os
 import platform
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -83,6 +84,64 @@ def proc_status_kib(pid: int, key: str) -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def _stat_fields(pid: int) -> list[str] | None:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return None
+
+
+def cpu_seconds(pids: Sequence[int]) -> float:
+    """User + system CPU time (s) of these processes and all their descendants (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    names: dict[int, list[str]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            fields = _stat_fields(int(entry.name))
+            if fields is not None:
+                names[int(entry.name)] = fields
+                children.setdefault(int(fields[1]), []).append(int(entry.name))
+    tick = os.sysconf("SC_CLK_TCK")
+    total, todo, seen = 0.0, list(pids), set()
+    while todo:
+        pid = todo.pop()
+        if pid in seen or pid not in names:
+            continue
+        seen.add(pid)
+        total += (int(names[pid][11]) + int(names[pid][12])) / tick
+        todo.extend(children.get(pid, []))
+    return total
+
+
+def postgres_cpu_seconds() -> float:
+    """CPU time (s) of every `postgres` process on this machine (the local cluster)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if Path(entry, "comm").read_text().strip() == "postgres":
+                    pids.append(int(entry.name))
+            except OSError:
+                continue
+    return cpu_seconds(pids)
+
+
+def fsync_latency_ms(directory: Path, n: int = 20, size: int = 30_000) -> float:
+    """Median time (ms) to write and fsync a new `size`-byte file in `directory`."""
+    directory.mkdir(parents=True, exist_ok=True)
+    times = []
+    for i in range(n):
+        path = directory / f".fsync-probe-{i}"
+        t0 = time.perf_counter()
+        with path.open("wb") as handle:
+            handle.write(os.urandom(size))
+            handle.flush()
+            os.fsync(handle.fileno())
+        times.append(1e3 * (time.perf_counter() - t0))
+        path.unlink()
+    return statistics.median(times)
 
 
 def peak_rss_mib(pid: int | None = None) -> float | None:

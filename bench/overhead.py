@@ -1,6 +1,7 @@
 """Orchestration overhead per test (claim → upload → objective → tell), next to Optuna's ask/tell.
 
-Run `python -m bench.overhead [--quick] [--backends sqlite,postgresql]` from the repository root.
+Run `python -m bench.overhead [--quick] [--backends sqlite,postgresql] [--server-workers 1,2]` from
+the repository root.
 Per backend, one real server process (`python -m rtho.cli serve`, RTHO_RATE_LIMIT_PER_MIN=0);
 per agent count N (1 and 8) a fresh two-story numerical PSO study with a wide swarm (100
 particles × 1 record, `stall_iterations` 0, far more tests than a run can do) that N agent
@@ -37,9 +38,12 @@ from bench.common import (
     PG_BENCH_DB,
     Row,
     ServerProcess,
+    cpu_seconds,
     create_tokens,
+    fsync_latency_ms,
     percentile,
     postgres_bench_url,
+    postgres_cpu_seconds,
     prepare_backend,
     report,
 )
@@ -111,6 +115,7 @@ def _agent_worker(args: tuple[str, str, str, int, float, int]) -> dict[str, Any]
     polls = 0
     last_done = time.monotonic()
     deadline = time.monotonic() + deadline_s
+    cpu0 = time.process_time()
     with RthoClient(base_url, token=token, timeout=30.0) as client:
         agent_id = client.register_agent(name, "numerical")
         empty_since: float | None = None
@@ -161,6 +166,7 @@ def _agent_worker(args: tuple[str, str, str, int, float, int]) -> dict[str, Any]
     return {
         "claim_ms": claim_ms,
         "upload_ms": upload_ms,
+        "client_cpu_s": time.process_time() - cpu0,
         "empty_polls": polls,
         "last_done_monotonic": last_done,
     }
@@ -185,14 +191,23 @@ def _summarise(parts: list[dict[str, Any]], wall: float) -> dict[str, Any]:
         "upload_max_ms": max(upload) if upload else float("nan"),
         "claim_max_ms": max(claim) if claim else float("nan"),
         "empty_polls": sum(p.get("empty_polls", 0) for p in parts),
+        "client_cpu_ms_per_test": 1e3
+        * sum(p.get("client_cpu_s", 0.0) for p in parts)
+        / max(1, len(total)),
         "errors": errors,
     }
 
 
 def run_rtho(
-    backend: str, agent_counts: Sequence[int], root: Path, seconds: float, pool: Any
+    backend: str,
+    agent_counts: Sequence[int],
+    root: Path,
+    seconds: float,
+    pool: Any,
+    server_workers: int = 1,
 ) -> list[dict[str, Any]]:
-    """One server per backend; per agent count a fresh study driven for `seconds`."""
+    """One server (`server_workers` processes) per backend; per agent count a fresh study
+    driven for `seconds`."""
     from server.client import RthoClient
 
     data_dir = root / backend
@@ -200,7 +215,10 @@ def run_rtho(
     n_max = max(agent_counts)
     names = [("bench-operator", "operator")] + [(f"ovh-agent-{i}", "agent") for i in range(n_max)]
     op_token, *agent_tokens = create_tokens(url, names)
-    server = ServerProcess(url, data_dir / "server").start()
+    server = ServerProcess(
+        url, data_dir / "server", env={"RTHO_WORKERS": str(server_workers)}
+    ).start()
+    fsync_ms = fsync_latency_ms(data_dir / "server")  # each accepted blob waits for one
     out: list[dict[str, Any]] = []
     try:
         with RthoClient(server.base_url, token=op_token, timeout=30.0) as op:
@@ -212,9 +230,18 @@ def run_rtho(
                     (server.base_url, tok, f"ovh-{n}-{i}", 10_000 * i + 1_000_000 * n, seconds, 1)
                     for i, tok in enumerate(agent_tokens[:n])
                 ]
+                assert server.proc is not None
+                cpu0 = (cpu_seconds([server.proc.pid]), postgres_cpu_seconds())
                 parts = pool.map_async(_agent_worker, jobs, chunksize=1).get(timeout=seconds + 90.0)
+                cpu1 = (cpu_seconds([server.proc.pid]), postgres_cpu_seconds())
                 ends = [p["last_done_monotonic"] for p in parts if "last_done_monotonic" in p]
                 wall = (max(ends) if ends else time.monotonic()) - t0
+                summary = _summarise(parts, wall)
+                done = max(1, summary["tests"])
+                # CPU per test does not depend on what else the machine runs (wall time does)
+                summary["server_cpu_ms_per_test"] = 1e3 * (cpu1[0] - cpu0[0]) / done
+                if backend == "postgresql":
+                    summary["postgres_cpu_ms_per_test"] = 1e3 * (cpu1[1] - cpu0[1]) / done
                 final = op.get_study(sid)
                 if final["status"] in ("running", "pausing", "paused"):
                     op.stop(sid)  # the next run gets a queue of its own
@@ -222,9 +249,11 @@ def run_rtho(
                     {
                         "backend": backend,
                         "agents": n,
+                        "server_workers": server_workers,
                         "study_status": final["status"],
                         "generation": final.get("generation"),
-                        **_summarise(parts, wall),
+                        "fsync_ms": fsync_ms,
+                        **summary,
                     }
                 )
     except Exception as exc:
@@ -311,18 +340,20 @@ def run_optuna(
 
 
 def _rtho_rows(r: dict[str, Any]) -> list[Row]:
-    backend, n = r["backend"], r["agents"]
+    n = r["agents"]
+    workers = int(r.get("server_workers", 1))
+    backend = r["backend"] + (f" ({workers} server processes)" if workers > 1 else "")
     note = f"{r['tests']} tests"
     if r["errors"]:
         note += f"; errors: {r['errors'][0][:120]}"
-    is_target = n == 8 and backend == "postgresql"
+    is_target = n == 8 and r["backend"] == "postgresql"
     return [
         Row(
             f"RTHO {backend}, {n} agent(s): median ms/test (claim + upload)",
             r["median_ms"],
             "ms",
-            TARGET_MEDIAN_MS_1 if n == 1 else None,
-            "lower" if n == 1 else "",
+            TARGET_MEDIAN_MS_1 if n == 1 and workers == 1 else None,
+            "lower" if n == 1 and workers == 1 else "",
             "{:.2f}",
             note + f"; claim {r['claim_median_ms']:.1f} / upload {r['upload_median_ms']:.1f} ms",
         ),
@@ -340,6 +371,20 @@ def _rtho_rows(r: dict[str, Any]) -> list[Row]:
             TARGET_TPS_8_PG if is_target else None,
             "higher" if is_target else "",
             "{:.1f}",
+        ),
+        Row(
+            f"RTHO {backend}, {n} agent(s): CPU ms/test server / agent client"
+            + (" / PostgreSQL" if "postgres_cpu_ms_per_test" in r else ""),
+            r.get("server_cpu_ms_per_test"),
+            "ms",
+            fmt="{:.2f}",
+            note=f"client {r.get('client_cpu_ms_per_test', float('nan')):.2f} ms"
+            + (
+                f", PostgreSQL {r['postgres_cpu_ms_per_test']:.2f} ms"
+                if "postgres_cpu_ms_per_test" in r
+                else ""
+            )
+            + f"; fsync of a 30-kB file {r.get('fsync_ms', float('nan')):.1f} ms",
         ),
     ]
 
@@ -366,12 +411,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--agents", default="1,8")
     parser.add_argument("--no-optuna", action="store_true")
     parser.add_argument(
+        "--server-workers",
+        default="1",
+        help="comma-separated server process counts to run (`rtho serve --workers`), e.g. 1,2",
+    )
+    parser.add_argument(
         "--seconds", type=float, default=None, help="length of each run, s (default 10, quick 5)"
     )
     args = parser.parse_args(argv)
     seconds = args.seconds or (5.0 if args.quick else 10.0)
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     agent_counts = [int(a) for a in args.agents.split(",") if a.strip()]
+    worker_counts = [int(w) for w in args.server_workers.split(",") if w.strip()]
     results: list[dict[str, Any]] = []
     optuna_results: list[dict[str, Any]] = []
     rows: list[Row] = []
@@ -394,17 +445,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         if have_optuna:
             pool.map(_warm, ["optuna"] * n_pool, chunksize=1)
         for backend in backends:
-            try:
-                runs = run_rtho(backend, agent_counts, root, seconds, pool)
-            except Exception as exc:
-                results.append({"backend": backend, "error": str(exc)})
-                first = str(exc).splitlines()[0] if str(exc) else repr(exc)
-                rows.append(Row(f"RTHO {backend}", None, note=first[:200]))
-                print(f"RTHO {backend} failed:\n{str(exc)[-3000:]}", flush=True)
-                continue
-            for r in runs:
-                results.append(r)
-                rows.extend(_rtho_rows(r))
+            for workers in worker_counts:
+                # more than one server process only pays with several agents
+                counts = [n for n in agent_counts if workers == 1 or n > 1]
+                if not counts:
+                    continue
+                try:
+                    runs = run_rtho(backend, counts, root, seconds, pool, workers)
+                except Exception as exc:
+                    results.append(
+                        {"backend": backend, "server_workers": workers, "error": str(exc)}
+                    )
+                    first = str(exc).splitlines()[0] if str(exc) else repr(exc)
+                    rows.append(Row(f"RTHO {backend} ×{workers}", None, note=first[:200]))
+                    print(f"RTHO {backend} failed:\n{str(exc)[-3000:]}", flush=True)
+                    continue
+                for r in runs:
+                    results.append(r)
+                    rows.extend(_rtho_rows(r))
         if have_optuna:
             for backend in backends:
                 for n in agent_counts:

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import click
@@ -39,12 +40,22 @@ def _settings(database_url: str | None, data_dir: Path | None, **extra: object) 
     help="Apply database migrations before starting (otherwise a stale schema stops "
     "the server with a message).",
 )
+@click.option(
+    "--workers",
+    type=click.IntRange(1, 64),
+    default=1,
+    envvar="RTHO_WORKERS",
+    show_default=True,
+    help="Server processes sharing the port (RTHO_WORKERS); studies are locked in the "
+    "database, so any number is safe. About one per CPU core for many agents.",
+)
 def serve(
     host: str | None,
     port: int | None,
     database_url: str | None,
     data_dir: Path | None,
     upgrade: bool,
+    workers: int,
 ) -> None:
     """Run the RTHO server: REST API under /api, dashboard at /, API docs at /docs.
 
@@ -71,9 +82,23 @@ def serve(
 
     click.echo(
         f"RTHO server on http://{settings.host}:{settings.port} "
-        f"(dashboard /, API docs /docs, data in {settings.data_dir})"
+        f"(dashboard /, API docs /docs, data in {settings.data_dir}"
+        + (f", {workers} worker processes)" if workers > 1 else ")")
     )
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    if workers == 1:
+        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+        return
+    # each worker process builds its own app from the environment: hand it these settings
+    os.environ["RTHO_DATABASE_URL"] = settings.url
+    os.environ["RTHO_DATA_DIR"] = str(settings.data_dir.resolve())
+    uvicorn.run(
+        "server.app:create_app",
+        factory=True,
+        workers=workers,
+        host=settings.host,
+        port=settings.port,
+        log_level="info",
+    )
 
 
 @click.group()

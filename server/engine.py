@@ -29,10 +29,13 @@ metrics, which the server recomputed from the uploaded channels (`rtho.objective
 when it accepted the result, scores the candidates with
 `rtho.campaign.score_generation` (so `score_candidate` with the spec's drift limit), tells the
 optimizer, asks the next batch and persists the optimizer state, the scores and the next
-generation's candidates and tests in the same transaction as the upload that finished the
-generation. That transaction holds the study row lock (PostgreSQL `SELECT ... FOR UPDATE`;
-SQLite serialises writers with `BEGIN IMMEDIATE`), so several server processes never advance a
-study twice. The stop rules are those of `rtho.campaign.run_campaign`: the optimizer's own rule,
+generation's candidates and tests in one transaction. That transaction holds the study row lock
+(PostgreSQL `SELECT ... FOR UPDATE`; SQLite serialises writers with `BEGIN IMMEDIATE`) and
+re-checks that the generation is complete, so several server processes never advance a study
+twice. A result itself is accepted under its test's row lock only (uploads of one study do not
+queue on the study lock); right after that commit the upload advances the study if it finished
+the generation, and should the server die in between, the periodic recovery, the next upload or
+the start-up reconciliation does it. The stop rules are those of `rtho.campaign.run_campaign`: the optimizer's own rule,
 an empty batch, or the next generation not fitting in `spec.max_tests`.
 
 Tests that never give a measurement count as "no measurement": a test that failed (its lease
@@ -46,11 +49,12 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select, update
+from sqlalchemy import func, select, text, update
 from sqlalchemy.orm import Session, defer
 
 from rtho.campaign import generation_fits, score_generation, tasks_for_generation
@@ -570,7 +574,8 @@ class Engine:
                     emit(session, kind, study_id, {"test_id": test_id, "reason": "lease expired"})
                 changed += len(moved)
                 self._reconcile_locked(session, study)
-        if changed:
+        advanced = self.reconcile_due()
+        if changed or advanced:
             self.bus.notify()
         return changed
 
@@ -660,6 +665,11 @@ class Engine:
         GET /api/records/{id}/samples and keep them (server.client does).
         """
         with self.db.session() as session:
+            if not self.db.sqlite:
+                # A claim is not a measurement: if PostgreSQL crashes before this commit
+                # reaches disk, the test is simply still queued and the holder's upload is
+                # refused as stale (409), so the claim need not wait for the WAL flush.
+                session.execute(text("SET LOCAL synchronous_commit TO OFF"))
             # the agent's heartbeat and its owner and rig kind in one statement
             agent = session.execute(
                 update(Agent)
@@ -811,16 +821,48 @@ class Engine:
                 raise queue.BadResult(f"channels: {exc}") from exc
         return Upload(meta=meta, blob=blob, metrics=metrics, sha256=digest)
 
+    def _store_blob_early(self, test_id: int, upload: Upload) -> None:
+        """Write the channels before the transaction when the lease looks current.
+
+        So the study lock is never held across the blob's fsync (with many agents, uploads of
+        one study queue on that lock). The transaction checks the lease again and finds the
+        blob already stored; a blob whose upload is then refused stays unreferenced on disk
+        (content-addressed, so it is harmless and never served).
+        """
+        if upload.sha256 is None:
+            return
+        token = str(upload.meta.get("lease_token") or "")
+        with self.db.read_session() as session:
+            row = session.execute(
+                select(TestJob.status, TestJob.lease_token).where(TestJob.id == test_id)
+            ).first()
+        current = (
+            row is not None
+            and row.status in (queue.CLAIMED, queue.QUEUED)
+            and row.lease_token is not None
+            and secrets.compare_digest(row.lease_token, token)
+        )
+        if current:
+            self.blobs.put(upload.blob, upload.sha256, verified=True)
+
     def upload_result(
         self, test_id: int, upload: Upload, user_id: int | None = None
     ) -> dict[str, Any]:
-        """Accept a verified result once; the generation advances in the same transaction."""
+        """Accept a verified result once, then advance the study if the upload finished it.
+
+        The result is accepted under the test's row lock only, so uploads of one study do not
+        queue on one lock; after that commit, `_reconcile_if_due` takes the study lock only
+        when the generation is complete (or the study is pausing / stopping). Scoring,
+        `tell`, the optimizer state and the next generation then commit together under the
+        study lock. If the server dies in between, the next upload, the periodic recovery or
+        the start-up reconciliation advances it (advancing is idempotent).
+        """
         if upload.meta.get("status") == "interrupted":
             reason = str(upload.meta.get("reason") or "interrupted")
             out = self.interrupted(test_id, str(upload.meta["lease_token"]), reason, user_id)
             return {**out, "duplicate": False}
+        self._store_blob_early(test_id, upload)
         with self.db.session() as session:
-            study = self._lock_study(session, self._study_of(session, test_id))
             test = queue.get_test(session, test_id, for_update=True)
             self._owned(session, test, user_id, str(upload.meta.get("lease_token") or ""))
             verified = upload.sha256 is not None
@@ -837,7 +879,7 @@ class Engine:
                 emit(
                     session,
                     "test.done",
-                    study.id,
+                    test.study_id,
                     {
                         "test_id": test.id,
                         "generation": test.generation,
@@ -850,13 +892,39 @@ class Engine:
                         "safety_events": list(upload.meta.get("safety_events") or [])[:20],
                     },
                 )
-                session.flush()
-                self._reconcile_locked(session, study)
+            study_id = test.study_id
             out = {
                 "test_id": test_id,
                 "status": test.status,
                 "duplicate": accepted.duplicate,
                 "channels_sha256": test.result_sha256,
             }
+        self._reconcile_if_due(study_id)  # also on a duplicate: the first may have died here
         self.bus.notify()
         return out
+
+    def _reconcile_if_due(self, study_id: int) -> bool:
+        """Reconcile the study (under its lock) if its generation is complete or it is
+        settling (pausing / stopping); a cheap read otherwise. True if it reconciled."""
+        with self.db.read_session() as session:
+            study = session.execute(
+                select(Study)
+                .where(Study.id == study_id)
+                .options(defer(Study.spec), defer(Study.optimizer_state))
+            ).scalar_one_or_none()
+            due = study is not None and (
+                study.status in ("pausing", "stopping")
+                or (
+                    study.status in ("running", "paused")
+                    and self._generation_finished(session, study)
+                )
+            )
+        if due:
+            self.reconcile(study_id)
+        return due
+
+    def reconcile_due(self) -> int:
+        """Reconcile every active study that is due (the periodic recovery calls this)."""
+        with self.db.read_session() as session:
+            ids = list(session.execute(select(Study.id).where(Study.status.in_(ACTIVE))).scalars())
+        return sum(self._reconcile_if_due(study_id) for study_id in ids)

@@ -337,3 +337,27 @@ def test_two_server_processes_advance_a_generation_once(settings: Settings) -> N
     finally:
         for eng in engines:
             eng.db.dispose()
+
+
+def test_generation_advances_after_a_crash_between_accept_and_advance(
+    engine: Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The result commits before the study advances: a server dying in between loses nothing,
+    and the periodic recovery (or the next upload) advances the study exactly once."""
+    study_id = engine.create_study(_spec(2, 3))
+    agent = engine.register_agent("rig", "numerical", {}, None)
+    jobs = [engine.claim(agent) for _ in range(2)]
+    assert all(j is not None for j in jobs)
+    _upload(engine, jobs[0])
+    with monkeypatch.context() as patch:  # the process "dies" right after the last commit
+        patch.setattr(engine, "_reconcile_if_due", lambda study_id: False)
+        _upload(engine, jobs[1])
+    assert _study(engine, study_id).generation == 0
+    assert _test_row(engine, jobs[1]["test_id"]).status == "done"  # the measurement is kept
+    engine.recover()  # what the lifespan task runs every recover_seconds
+    assert _study(engine, study_id).generation == 1
+    engine.recover()
+    assert _study(engine, study_id).generation == 1  # advancing is idempotent
+    # the agent's retry of the same upload is a duplicate and advances nothing further
+    assert _upload(engine, jobs[1])["duplicate"] is True
+    assert _study(engine, study_id).generation == 1

@@ -664,7 +664,7 @@ class Agent:
 
     def _store_result(self, job: Job, result: Any) -> None:
         """Write the result to the outbox (durable), then try to deliver it."""
-        npz = result.channels.to_npz_bytes()
+        npz = result.channels.to_npz_bytes(compact=True)  # byte-shuffled: smaller to send and keep
         meta = dict(result.to_meta())
         meta["lease_token"] = job.lease_token
         meta["channels_sha256"] = hashlib.sha256(npz).hexdigest()

@@ -3,6 +3,16 @@
 Every test, numerical, simulated RTHS or hardware, produces a `Channels`: equally spaced samples
 at `dt` seconds, one array per named channel (see docs/ARCHITECTURE.md for the names). The NPZ
 form is lossless and compressed; the CSV form has a header naming each channel with its unit.
+
+Two NPZ encodings, both lossless and both read by `from_npz_bytes`:
+
+- plain (`to_npz_bytes()`): one array per channel, readable with `numpy.load` alone; what
+  downloads and `rtho simulate --export` give;
+- compact (`to_npz_bytes(compact=True)`): each channel's bytes are shuffled (all first bytes,
+  then all second bytes, ...) before deflate, the filter HDF5 and Blosc call "shuffle". Sampled
+  signals vary slowly, so their high bytes repeat and compress far better: about 0.75 MB for a
+  40-s, 8-channel float32 test against 1.1 MB plain. Agents upload and the server stores this
+  form; `meta["encoding"]` names the shuffled entries with their dtype.
 """
 
 from __future__ import annotations
@@ -55,15 +65,53 @@ class Channels:
         """Channel names in insertion order."""
         return list(self.data)
 
-    def to_npz_bytes(self) -> bytes:
-        """Lossless, compressed NPZ with a JSON metadata entry (dt, units, order)."""
-        meta = {"dt": self.dt, "units": self.units, "order": self.names()}
+    def to_npz_bytes(self, compact: bool = False) -> bytes:
+        """Lossless, compressed NPZ with a JSON metadata entry (dt, units, order).
+
+        `compact` byte-shuffles every channel before compression (see the module docstring).
+        """
+        meta: dict[str, object] = {"dt": self.dt, "units": self.units, "order": self.names()}
+        arrays: dict[str, np.ndarray] = {}
+        encoding: dict[str, str] = {}
+        for i, values in enumerate(self.data.values()):
+            key = f"ch_{i}"
+            if compact and values.dtype.kind in "fiu" and values.dtype.itemsize > 1:
+                little = np.ascontiguousarray(values, dtype=values.dtype.newbyteorder("<"))
+                arrays[key] = little.view(np.uint8).reshape(-1, little.itemsize).T.ravel()
+                encoding[key] = little.dtype.str
+            else:
+                arrays[key] = values
+        if encoding:
+            meta["encoding"] = {k: {"shuffle": v} for k, v in encoding.items()}
         buf = io.BytesIO()
-        arrays = {f"ch_{i}": v for i, v in enumerate(self.data.values())}
         np.savez_compressed(
             buf, **{META_KEY: np.frombuffer(json.dumps(meta).encode(), np.uint8)}, **arrays
         )
         return buf.getvalue()
+
+    @classmethod
+    def plain_npz(cls, blob: bytes) -> bytes:
+        """`blob` in the plain encoding (readable by numpy alone); unchanged if it already is."""
+        try:
+            with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+                meta = json.loads(bytes(npz[META_KEY]).decode())
+        except Exception as exc:
+            raise ChannelsFormatError(f"not a valid channels file: {exc}") from exc
+        if not meta.get("encoding"):
+            return blob
+        return cls.from_npz_bytes(blob).to_npz_bytes()
+
+    @staticmethod
+    def _unshuffle(raw: np.ndarray, dtype_str: str) -> np.ndarray:
+        dtype = np.dtype(dtype_str)
+        if dtype.kind not in "fiu" or raw.dtype != np.uint8 or raw.ndim != 1:
+            raise ChannelsFormatError(f"bad shuffled channel ({raw.dtype}, {dtype_str})")
+        if raw.size % dtype.itemsize:
+            raise ChannelsFormatError(
+                f"shuffled channel of {raw.size} bytes is not a whole number of {dtype_str}"
+            )
+        planes = raw.reshape(dtype.itemsize, -1)
+        return planes.T.copy().view(dtype).ravel().astype(dtype.newbyteorder("="), copy=False)
 
     @classmethod
     def from_npz_bytes(cls, blob: bytes) -> Channels:
@@ -73,9 +121,14 @@ class Channels:
                 meta = json.loads(bytes(npz[META_KEY]).decode())
                 dt = float(meta["dt"])
                 order = list(meta["order"])
+                encoding = dict(meta.get("encoding") or {})
                 out = cls(dt=dt)
                 for i, name in enumerate(order):
-                    out.add(name, np.array(npz[f"ch_{i}"]), str(meta["units"][name]))
+                    key = f"ch_{i}"
+                    values = np.array(npz[key])
+                    if key in encoding:
+                        values = cls._unshuffle(values, str(encoding[key]["shuffle"]))
+                    out.add(name, values, str(meta["units"][name]))
         except ChannelsFormatError:
             raise
         except Exception as exc:  # zip, json, key and shape errors all mean a bad file

@@ -98,7 +98,7 @@ def channels(
     filename = f"test-{test_id}-channels"
     if format == "npz":
         return Response(
-            blob,
+            Channels.plain_npz(blob),  # stored byte-shuffled; downloads open with numpy.load
             media_type="application/octet-stream",
             headers={"Content-Disposition": f'attachment; filename="{filename}.npz"'},
         )

@@ -112,6 +112,11 @@ def setup_logging(agent_name: str, level: int = logging.INFO) -> _ContextFilter:
     return ctx
 
 
+#: how long a claim may wait on the server for the next test (s; our choice: short enough that
+#: SIGTERM while idle still exits within about a second)
+CLAIM_WAIT_S = 1.0
+
+
 @dataclass
 class Backoff:
     """Exponential backoff with jitter ("equal jitter": half fixed, half random), in seconds."""
@@ -302,8 +307,10 @@ class Agent:
         shutdown_upload_s: float = 15.0,
         log_context: _ContextFilter | None = None,
         rig_factory: Callable[[AgentConfig], Any] | None = None,
+        claim_wait_s: float = CLAIM_WAIT_S,
     ) -> None:
         self.config = config
+        self.claim_wait_s = claim_wait_s
         self.max_tests = max_tests
         self.exit_when_idle_s = exit_when_idle_s
         self.idle_backoff = idle_backoff or Backoff(base_s=0.1, max_s=1.0)
@@ -735,7 +742,9 @@ class Agent:
                 m.set(S.CLAIMING)
                 try:
                     assert self.agent_id is not None
-                    job = self.client.claim(self.agent_id)
+                    asked = time.monotonic()
+                    job = self.client.claim(self.agent_id, wait_s=self.claim_wait_s)
+                    waited = time.monotonic() - asked
                 except (httpx.TransportError, ApiError) as exc:
                     if isinstance(exc, ApiError) and exc.status in (401, 403):
                         self.log.error("claim refused: %s", exc)
@@ -754,6 +763,8 @@ class Agent:
                     if self.idle_backoff.attempts == 0:
                         self.log.info("no test for rig kind %s: waiting", self.config.rig_kind)
                     delay = self.idle_backoff.next()
+                    if self.claim_wait_s > 0 and waited >= 0.8 * self.claim_wait_s:
+                        delay = 0.0  # the server already waited for work (long poll)
                     m.set(S.PAUSED, "no test available")
                     if self._idle_expired(idle_since):
                         m.set(S.IDLE, "idle timeout")

@@ -254,9 +254,13 @@ class RthoClient:
         body = {"name": name, "rig_kind": rig_kind, "capabilities": capabilities or {}}
         return int(self._json("POST", "/api/agents/register", json=body)["agent_id"])
 
-    def claim(self, agent_id: int) -> Job | None:
-        """POST /api/agents/{id}/claim: the next job for this agent's rig kind, or None (204)."""
-        response = self._request("POST", f"/api/agents/{agent_id}/claim")
+    def claim(self, agent_id: int, wait_s: float = 0.0) -> Job | None:
+        """POST /api/agents/{id}/claim: the next job for this agent's rig kind, or None (204).
+
+        With `wait_s` the server holds the answer up to that long until a test is queued.
+        """
+        params = {"wait": wait_s} if wait_s > 0 else None
+        response = self._request("POST", f"/api/agents/{agent_id}/claim", params=params)
         if response.status_code == 204:
             return None
         job = response.json()

@@ -658,6 +658,26 @@ class Engine:
             self._study_job_fields[study_id] = known
         return known
 
+    def has_work(self, agent_id: int) -> bool:
+        """Whether a test of this agent's rig kind is queued in a running study (read only)."""
+        with self.db.read_session() as session:
+            rig_kind = session.execute(select(Agent.rig_kind).where(Agent.id == agent_id)).scalar()
+            if rig_kind is None:
+                return True  # let claim() answer the 404
+            return (
+                session.execute(
+                    select(TestJob.id)
+                    .join(Study, Study.id == TestJob.study_id)
+                    .where(
+                        TestJob.status == queue.QUEUED,
+                        TestJob.rig_kind == rig_kind,
+                        Study.status == "running",
+                    )
+                    .limit(1)
+                ).first()
+                is not None
+            )
+
     def claim(self, agent_id: int, user_id: int | None = None) -> dict[str, Any] | None:
         """Hand the agent its next job (the payload of docs/ARCHITECTURE.md), or None.
 

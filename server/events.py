@@ -53,7 +53,7 @@ def format_sse(event: Event) -> str:
 
 
 class EventBus:
-    """In-process wake-up of SSE streams; the database is the source of truth."""
+    """In-process wake-up of SSE streams and waiting claims; the database is the source of truth."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -68,6 +68,18 @@ class EventBus:
                 loop.call_soon_threadsafe(flag.set)
             except RuntimeError:  # loop closed
                 self._discard(loop, flag)
+
+    async def wait(self, timeout: float) -> None:
+        """Return at the next `notify()` of this process, or after `timeout` seconds."""
+        loop = asyncio.get_running_loop()
+        flag = asyncio.Event()
+        with self._lock:
+            self._waiters.add((loop, flag))
+        try:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(flag.wait(), timeout=max(0.0, timeout))
+        finally:
+            self._discard(loop, flag)
 
     def _discard(self, loop: asyncio.AbstractEventLoop, flag: asyncio.Event) -> None:
         with self._lock:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any
+import time
+from typing import Annotated, Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
 from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
 
 from rtho.spec import required_rig_kind
 from server.api.deps import AgentPrincipal, DbId, State, Viewer
@@ -66,12 +68,30 @@ def register(body: RegisterBody, principal: AgentPrincipal, state: State) -> dic
     return {"agent_id": agent_id}
 
 
+#: how often a waiting claim looks for work queued by another server process, s (our choice)
+CLAIM_POLL_S = 0.25
+
+
 @router.post("/{agent_id}/claim", response_model=None)
-def claim(agent_id: DbId, principal: AgentPrincipal, state: State) -> dict[str, Any] | Response:
-    """The next test for this agent's rig kind (200), or 204 when there is none."""
-    job = state.engine.claim(agent_id, principal.user_id)
+async def claim(
+    agent_id: DbId,
+    principal: AgentPrincipal,
+    state: State,
+    wait: Annotated[float, Query(ge=0.0, le=10.0, description="long-poll up to this many s")] = 0,
+) -> dict[str, Any] | Response:
+    """The next test for this agent's rig kind (200), or 204 when there is none.
+
+    With `wait` the answer waits up to that many seconds for a test (a new generation, a
+    re-queued test, a resumed study), so idle agents start the next test at once instead of
+    polling. It wakes on this process's commits and looks every 0.25 s for other processes'.
+    """
+    deadline = time.monotonic() + wait
+    job = await run_in_threadpool(state.engine.claim, agent_id, principal.user_id)
+    while job is None and (left := deadline - time.monotonic()) > 0:
+        await state.bus.wait(min(CLAIM_POLL_S, left))
+        if await run_in_threadpool(state.engine.has_work, agent_id):
+            job = await run_in_threadpool(state.engine.claim, agent_id, principal.user_id)
     if job is None:
         return Response(status_code=204)
-    # already JSON-safe (plain floats and strings): skip FastAPI's per-element jsonable_encoder,
-    # which costs more than the claim itself on a record of tens of thousands of samples
+    # already JSON-safe (plain floats and strings): skip FastAPI's per-element jsonable_encoder
     return JSONResponse(job)

@@ -97,11 +97,16 @@ def _clamp(value: Any) -> Any:
 
 
 def _clamp_ids(case: Any) -> None:
-    """Keep path / query integers in the database's range (the known bug has its own test)."""
+    """Keep path / query integers in the database's range (the known bug has its own test),
+    and a claim's long-poll `wait` short (a valid 10-s wait on an empty queue is just slow)."""
     for part in ("path_parameters", "query"):
         values = getattr(case, part, None)
         if isinstance(values, dict):
-            setattr(case, part, {k: _clamp(v) for k, v in values.items()})
+            values = {k: _clamp(v) for k, v in values.items()}
+            wait = values.get("wait")
+            if isinstance(wait, int | float) and not isinstance(wait, bool) and wait > 0.2:
+                values["wait"] = 0.2
+            setattr(case, part, values)
 
 
 def _problem(status: int, body: bytes, had_token: bool) -> str | None:

@@ -547,3 +547,33 @@ def test_agents_only_touch_their_own_tests(
         headers=_h(other),
     )
     assert bad_kind.status_code == 422
+
+
+def test_claim_long_polls_until_the_next_generation(
+    settings: Settings, tokens: dict[str, str]
+) -> None:
+    """`wait`: an idle agent gets the next generation's first test as soon as it is queued."""
+    with LiveServerFactory(settings) as live, RthoClient(live.url, tokens["operator"]) as op:
+        op.create_study(_spec_data(swarm=2, iterations=2))
+        with RthoClient(live.url, tokens["agent"]) as agent:
+            agent_id = agent.register_agent("long-poll", "numerical")
+            first = [agent.claim(agent_id) for _ in range(2)]  # the whole first generation
+            assert all(j is not None for j in first)
+            t0 = time.monotonic()
+            assert agent.claim(agent_id, wait_s=0.4) is None  # nothing queued: 204 after 0.4 s
+            assert 0.35 <= time.monotonic() - t0 < 5.0
+
+            got: list[Any] = []
+            waiter = threading.Thread(
+                target=lambda: got.append((agent.claim(agent_id, wait_s=8.0), time.monotonic()))
+            )
+            with RthoClient(live.url, tokens["agent"]) as other:
+                waiter.start()
+                time.sleep(0.3)  # the waiter is now parked on the server
+                for job in first:
+                    assert job is not None
+                    _run_job(other, job)
+                done = time.monotonic()
+            waiter.join(timeout=15)
+    assert got and got[0][0] is not None and got[0][0].generation == 1
+    assert got[0][1] - done < 2.0  # woken by the commit, long before the 8-s wait ran out

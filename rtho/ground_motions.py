@@ -19,12 +19,17 @@ Choices of ours (the seed does not say):
 
 from __future__ import annotations
 
+import hashlib
+import math
 import re
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from fractions import Fraction
 from functools import lru_cache
 from pathlib import Path
 
+import numba
 import numpy as np
 import scipy.signal
 from scipy.integrate import cumulative_trapezoid
@@ -314,11 +319,172 @@ def lowpass(
     return scipy.signal.sosfiltfilt(sos, x, padlen=min(3 * (2 * len(sos) + 1), n - 1))
 
 
+@lru_cache(maxsize=64)
+def _sos_zi(order: int, fc: float, btype: str, rate_hz: float) -> np.ndarray:
+    """scipy.signal.sosfilt_zi of the cached design (steady state of every section)."""
+    return scipy.signal.sosfilt_zi(_butter_sos(order, fc, btype, rate_hz))
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def _biquad_pass(
+    y: np.ndarray,
+    r: tuple[int, int, int, int],
+    i0: int,
+    i1: int,
+    step: int,
+    b: tuple[float, float, float, float, float],
+    z: tuple[float, float, float, float, float, float, float, float],
+) -> tuple[float, float, float, float, float, float, float, float]:
+    """One second-order section over y[r_j, i] for i = i0, i0 + step, ... (exclusive i1), in
+    place, four rows side by side; the recursion of scipy's `_sosfilt` (direct form II
+    transposed). z = (z0, z1) of each of the four rows; returns the final states."""
+    b0, b1, b2, a1, a2 = b
+    za0, za1, zb0, zb1, zc0, zc1, zd0, zd1 = z
+    ra, rb, rc, rd = r
+    for i in range(i0, i1, step):
+        xa = y[ra, i]
+        xb = y[rb, i]
+        xc = y[rc, i]
+        xd = y[rd, i]
+        ya = b0 * xa + za0
+        yb = b0 * xb + zb0
+        yc = b0 * xc + zc0
+        yd = b0 * xd + zd0
+        za0 = b1 * xa - a1 * ya + za1
+        zb0 = b1 * xb - a1 * yb + zb1
+        zc0 = b1 * xc - a1 * yc + zc1
+        zd0 = b1 * xd - a1 * yd + zd1
+        za1 = b2 * xa - a2 * ya
+        zb1 = b2 * xb - a2 * yb
+        zc1 = b2 * xc - a2 * yc
+        zd1 = b2 * xd - a2 * yd
+        y[ra, i] = ya
+        y[rb, i] = yb
+        y[rc, i] = yc
+        y[rd, i] = yd
+    return za0, za1, zb0, zb1, zc0, zc1, zd0, zd1
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
+def _sosfiltfilt_peaks(
+    x: np.ndarray, sos: np.ndarray, zi: np.ndarray, edge: int, y: np.ndarray, peaks: np.ndarray
+) -> None:
+    """peaks[c] = max |sosfiltfilt(sos, x[c], padlen=edge)|, NaN if a filtered value is not finite.
+
+    The arithmetic of scipy.signal.sosfiltfilt (padtype "odd") in the same order: odd extension
+    by `edge` samples at both ends (2 x_0 - x_i), initial state zi·ext_0, forward pass, initial
+    state zi·y_last, backward pass, each pass the direct-form-II-transposed recursion of scipy's
+    `_sosfilt`; the sections of the cascade are applied one after the other over the whole
+    signal (the same operations on the same operands as section by section per sample). So the
+    peak is bit-identical to np.max(np.abs(sosfiltfilt(...))). The recursions are latency-bound,
+    so four rows are filtered side by side. Scratch y: (rows, n + 2 edge); 1 <= edge <= n - 1.
+    Compiled without the NRT: no allocation, no reference counting.
+    """
+    rows, n = x.shape
+    ns = sos.shape[0]
+    m = n + 2 * edge
+    for c in range(rows):
+        x0 = x[c, 0]
+        xl = x[c, n - 1]
+        for i in range(edge):
+            y[c, i] = 2.0 * x0 - x[c, edge - i]
+            y[c, edge + n + i] = 2.0 * xl - x[c, n - 2 - i]
+        for i in range(n):
+            y[c, edge + i] = x[c, i]
+    for g in range(0, rows, 4):
+        # four rows per group; a short last group repeats its last row (results discarded)
+        r = (g, min(g + 1, rows - 1), min(g + 2, rows - 1), min(g + 3, rows - 1))
+        e0 = (y[r[0], 0], y[r[1], 0], y[r[2], 0], y[r[3], 0])
+        for s in range(ns):
+            b = (sos[s, 0], sos[s, 1], sos[s, 2], sos[s, 4], sos[s, 5])
+            z = (
+                zi[s, 0] * e0[0],
+                zi[s, 1] * e0[0],
+                zi[s, 0] * e0[1],
+                zi[s, 1] * e0[1],
+                zi[s, 0] * e0[2],
+                zi[s, 1] * e0[2],
+                zi[s, 0] * e0[3],
+                zi[s, 1] * e0[3],
+            )
+            _biquad_pass(y, r, 0, m, 1, b, z)
+            # the next section starts from ext_0 again (scipy: zi of every section · ext_0)
+        e1 = (y[r[0], m - 1], y[r[1], m - 1], y[r[2], m - 1], y[r[3], m - 1])
+        for s in range(ns):
+            b = (sos[s, 0], sos[s, 1], sos[s, 2], sos[s, 4], sos[s, 5])
+            z = (
+                zi[s, 0] * e1[0],
+                zi[s, 1] * e1[0],
+                zi[s, 0] * e1[1],
+                zi[s, 1] * e1[1],
+                zi[s, 0] * e1[2],
+                zi[s, 1] * e1[2],
+                zi[s, 0] * e1[3],
+                zi[s, 1] * e1[3],
+            )
+            _biquad_pass(y, r, m - 1, -1, -1, b, z)
+    for c in range(rows):
+        pk = 0.0
+        for i in range(edge, edge + n):
+            a = abs(y[c, i])
+            if a > pk:
+                pk = a
+            elif a != a:
+                pk = math.inf  # NaN: marked (sticky), reported as NaN below
+        peaks[c] = pk if math.isfinite(pk) else math.nan
+
+
+def lowpass_peaks(
+    acc: np.ndarray, rate_hz: float, fc: float = LOWPASS_FC_HZ, order: int = LOWPASS_ORDER
+) -> np.ndarray:
+    """max |lowpass(row)| of every row of `acc` (rows × n, n >= 2); NaN where not finite.
+
+    Bit-identical to np.max(np.abs(lowpass(acc, rate_hz, fc, order)), axis=-1) (same
+    arithmetic, compiled, without the filtered copy); `rtho.objectives.test_metrics` uses it.
+    """
+    _check_filter(fc, rate_hz)
+    x = np.ascontiguousarray(acc, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] < 2:
+        raise ValueError(f"lowpass_peaks: need rows × n with n >= 2, got shape {x.shape}")
+    sos = _butter_sos(order, fc, "lowpass", rate_hz)
+    zi = _sos_zi(order, fc, "lowpass", rate_hz)
+    rows, n = x.shape
+    edge = min(3 * (2 * len(sos) + 1), n - 1)  # as `lowpass` (padlen)
+    y = np.empty((rows, n + 2 * edge))
+    peaks = np.empty(rows)
+    _sosfiltfilt_peaks(x, sos, zi, edge, y, peaks)
+    return peaks
+
+
+PROCESS_CACHE_SIZE = 16  # ours: processed records kept per process (≈ 0.5 MB each at 1024 Hz)
+_PROCESSED: OrderedDict[tuple[object, ...], np.ndarray] = OrderedDict()
+_PROCESSED_LOCK = threading.Lock()
+
+
 def process(gm: GroundMotion, scale: float, rate_hz: float) -> np.ndarray:
-    """Test excitation at rate_hz, m/s²: resample → scale → causal 0.25-Hz 2-pole high-pass."""
+    """Test excitation at rate_hz, m/s²: resample → scale → causal 0.25-Hz 2-pole high-pass.
+
+    A study runs the same few records at one scale and rate many times, so the result is kept
+    per process in a small LRU cache (PROCESS_CACHE_SIZE entries) keyed on the record's content
+    (a hash of its samples and dt, not the object), the scale and the rate; every call returns a
+    fresh copy, so callers may modify it.
+    """
     if not (np.isfinite(scale) and scale > 0.0):
         raise ValueError(f"scale must be a finite number > 0, got {scale}")
-    return highpass(resample(gm.acc, gm.dt, rate_hz) * float(scale), rate_hz)
+    acc = np.ascontiguousarray(gm.acc, dtype=np.float64)
+    digest = hashlib.blake2b(acc.view(np.uint8), digest_size=16).digest()
+    key = (digest, acc.shape, float(gm.dt), float(scale), float(rate_hz))
+    with _PROCESSED_LOCK:
+        hit = _PROCESSED.get(key)
+        if hit is not None:
+            _PROCESSED.move_to_end(key)
+            return hit.copy()
+    out = highpass(resample(acc, gm.dt, rate_hz) * float(scale), rate_hz)
+    with _PROCESSED_LOCK:
+        _PROCESSED[key] = out.copy()
+        while len(_PROCESSED) > PROCESS_CACHE_SIZE:
+            _PROCESSED.popitem(last=False)
+    return out
 
 
 def integrate(acc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

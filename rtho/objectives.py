@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from rtho.channels import Channels
-from rtho.ground_motions import LOWPASS_FC_HZ, lowpass
+from rtho.ground_motions import LOWPASS_FC_HZ, lowpass_peaks
 from rtho.optimizers.base import Evaluation
 
 INVALID_OBJECTIVE = 1.0e30  # our choice: objective reported for a test with non-finite metrics
@@ -32,12 +32,13 @@ INVALID_VIOLATION = 1.0e6  # our choice: violation added per record with non-fin
 
 
 def _peak(x: np.ndarray) -> float:
+    """max |x| (as max(max x, -min x): two vectorised passes, no temporary); NaN for an empty
+    or non-finite channel."""
     x = np.asarray(x, dtype=np.float64)
     if x.size == 0:
         return math.nan
-    if not np.all(np.isfinite(x)):
-        return math.nan
-    return float(np.max(np.abs(x)))
+    peak = max(float(np.max(x)), -float(np.min(x)))
+    return peak if math.isfinite(peak) else math.nan
 
 
 def test_metrics(channels: Channels) -> dict[str, Any]:
@@ -51,18 +52,22 @@ def test_metrics(channels: Channels) -> dict[str, Any]:
     if "disp_base" not in channels:
         raise ValueError("channels: missing 'disp_base' (isolation drift)")
     per_acc: dict[str, float] = {}
-    filtered: list[str] = []  # finite channels that get the 20-Hz low-pass, in one call
+    filtered: list[str] = []  # channels that get the 20-Hz low-pass, in one call
     for name in acc_names:
         a = np.asarray(channels[name], dtype=np.float64)
-        if rate_hz > 2.0 * LOWPASS_FC_HZ and a.size > 1 and np.all(np.isfinite(a)):
+        if rate_hz > 2.0 * LOWPASS_FC_HZ and a.size > 1:
             filtered.append(name)
-        per_acc[name.removeprefix("acc_")] = _peak(a)  # unfiltered (non-finite → nan)
+        else:
+            per_acc[name.removeprefix("acc_")] = _peak(a)  # unfiltered (non-finite → nan)
     if filtered:
-        stack = lowpass(
+        # max |lowpass(a)| of every channel at once (bit-identical to filtering then taking the
+        # peak); a non-finite channel gives NaN, as its unfiltered peak does
+        peaks = lowpass_peaks(
             np.vstack([np.asarray(channels[n], dtype=np.float64) for n in filtered]), rate_hz
         )
-        for name, row in zip(filtered, stack, strict=True):
-            per_acc[name.removeprefix("acc_")] = _peak(row)
+        for name, peak in zip(filtered, peaks, strict=True):
+            per_acc[name.removeprefix("acc_")] = float(peak)
+        per_acc = {n.removeprefix("acc_"): per_acc[n.removeprefix("acc_")] for n in acc_names}
     per_disp = {
         n.removeprefix("disp_"): _peak(channels[n])
         for n in channels.names()

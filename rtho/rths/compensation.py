@@ -97,7 +97,7 @@ class Compensator:
         )
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def compensate(
     coef: np.ndarray, x: float, v: float, a: float, j: float, err: float, force: float
 ) -> float:

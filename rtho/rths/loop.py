@@ -24,10 +24,20 @@ time.perf_counter deadlines (gc disabled meanwhile), so both modes run the same 
 bit-identical channels. Other rigs (hardware adapters) go through `Rig.exchange` each step with
 the same compiled controller step. The numerical rig runs case 1 as the exact (ZOH) linear model
 and case 2 through the same controller with an ideal transfer system.
+
+Speed (issue 4: ≥ 2000× real time end to end): the per-step helpers (`c1_control`, `c2_control`,
+the plant exchanges, `delay_line`, `compensate`) are inlined into the `*_advance` kernels at numba
+IR level, and the kernels are compiled without numba's reference-counting runtime
+(`_nrt=False`: they never allocate). Otherwise every helper call increfs and decrefs each array
+argument with atomic instructions - about 20 per step, which had doubled the loop time. Neither
+changes an operation: the channels are bit-identical. The candidate-independent pieces (the
+case-2 building's ZOH matrices, the case-1 base per c_b, the table plant per parameter set, the
+processed record) are cached per process.
 """
 
 from __future__ import annotations
 
+import functools
 import gc
 import math
 import time
@@ -184,7 +194,7 @@ def _jsonable(obj: Any) -> Any:
 
 
 # ------------------------------------------------------------------ compiled controller steps
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def c1_control(
     k: int,
     meas: np.ndarray,
@@ -259,7 +269,7 @@ def c1_control(
     return code
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
 def c1_rths_advance(
     k0: int,
     k1: int,
@@ -302,7 +312,7 @@ def c1_rths_advance(
     return 0
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
 def c1_num_advance(
     k0: int,
     k1: int,
@@ -321,7 +331,7 @@ def c1_num_advance(
     On abort cs[5] = code, cs[6] = step. `y` holds the outputs, then the next state (scratch).
     """
     n = s.shape[0]
-    tmp = np.empty(n)
+    tmp = y  # the outputs are logged before the next state overwrites them
     for k in range(k0, k1):
         for r in range(Cout.shape[0]):
             acc = 0.0
@@ -346,7 +356,7 @@ def c1_num_advance(
     return 0
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def c2_control(
     k: int,
     meas: np.ndarray,
@@ -445,7 +455,7 @@ def c2_control(
     return code
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
 def c2_rths_advance(
     k0: int,
     k1: int,
@@ -492,7 +502,7 @@ def c2_rths_advance(
     return 0
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
 def c2_num_advance(
     k0: int,
     k1: int,
@@ -551,14 +561,63 @@ def default_identification(rig: Rig, rate_hz: int, options: dict[str, Any]) -> d
     return _IDENT_CACHE[key]
 
 
+@functools.lru_cache(maxsize=256)
+def _c1_base(cb: float, rate_hz: int) -> tuple[np.ndarray, np.ndarray]:
+    """Case-1 numerical substructure (the base: m_b, c_b, k_b) at rate_hz, exact ZOH (Ad, Bd).
+
+    State [x_b, v_b], inputs [ground acceleration, interface force]. Cached per c_b (a candidate
+    is tested under every record of the study); the kernels only read the arrays.
+    """
+    mb, kb = TWO_STORY_BASE_MASS_KG, TWO_STORY_KB_N_M
+    A = np.array([[0.0, 1.0], [-kb / mb, -cb / mb]])
+    B = np.array([[0.0, 0.0], [-1.0, 1.0 / mb]])
+    dn = discretize(A, B, np.eye(2), np.zeros((2, 2)), 1.0 / rate_hz, hold="zoh")
+    return dn.Ad, dn.Bd
+
+
+@functools.lru_cache(maxsize=8)
+def _c2_structure(rate_hz: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:
+    """Case-2 numerical substructure at rate_hz: (Ad, Bd, Cacc, n_dof, k_b) for `c2_control`.
+
+    Ad, Bd: exact ZOH of `five_story()`; Cacc = [C_acc | D_acc,force], the absolute-acceleration
+    outputs. The building does not depend on the candidate, so it is built once per rate and
+    process (the arrays are shared between tests: the kernels only read them).
+    """
+    b = five_story()
+    A, B, C, D = b.state_space()
+    dn = discretize(A, B, C, D, 1.0 / rate_hz, hold="zoh")
+    nd = b.n
+    cacc = np.zeros((nd, 2 * nd + 1))
+    cacc[:, : 2 * nd] = C[2 * nd : 3 * nd]
+    cacc[:, 2 * nd] = D[2 * nd : 3 * nd, 1]
+    kb_iso = float(b.K[0, 0] - (-b.K[0, 1:]).sum()) if nd > 1 else float(b.K[0, 0])
+    return dn.Ad, dn.Bd, cacc, nd, kb_iso
+
+
 def ground_kinematics(ag: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Ground velocity and displacement consistent with a zero-order-held acceleration (n+1)."""
-    n = ag.size
-    vg = np.zeros(n + 1)
-    xg = np.zeros(n + 1)
-    vg[1:] = np.cumsum(ag) * dt
-    xg[1:] = np.cumsum(vg[:-1] * dt + 0.5 * ag * dt * dt)
+    """Ground velocity and displacement consistent with a zero-order-held acceleration (n+1).
+
+    vg[k+1] = (Σ_{i<=k} ag_i)·dt, xg[k+1] = Σ_{i<=k} (vg_i·dt + 0.5·ag_i·dt²): the numbers of
+    np.cumsum (a running sum) in one compiled pass.
+    """
+    a = np.ascontiguousarray(ag, dtype=np.float64)
+    vg = np.empty(a.size + 1)
+    xg = np.empty(a.size + 1)
+    _ground_kinematics(a, float(dt), vg, xg)
     return vg, xg
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
+def _ground_kinematics(ag: np.ndarray, dt: float, vg: np.ndarray, xg: np.ndarray) -> None:
+    vg[0] = 0.0
+    xg[0] = 0.0
+    sa = 0.0
+    sx = 0.0
+    for i in range(ag.shape[0]):
+        sx += vg[i] * dt + 0.5 * ag[i] * dt * dt
+        sa += ag[i]
+        vg[i + 1] = sa * dt
+        xg[i + 1] = sx
 
 
 def _empty_channels(dt: float, spec: tuple[tuple[str, str], ...]) -> Channels:
@@ -801,10 +860,7 @@ def _run_test(
         vg, xg = ground_kinematics(ag, dt)
         cb = float(request.params["cb"])
         mb, kb = TWO_STORY_BASE_MASS_KG, TWO_STORY_KB_N_M
-        A = np.array([[0.0, 1.0], [-kb / mb, -cb / mb]])
-        B = np.array([[0.0, 0.0], [-1.0, 1.0 / mb]])
-        dn = discretize(A, B, np.eye(2), np.zeros((2, 2)), dt, hold="zoh")
-        Adn, Bdn = dn.Ad, dn.Bd
+        Adn, Bdn = _c1_base(cb, rate)
         m1, m2 = TWO_STORY_FLOOR_MASSES_KG
         npar = np.array([mb, cb, kb, dt, m1, m2])
         cs = np.zeros(8)
@@ -858,18 +914,10 @@ def _run_test(
     else:
         spec = C2_CHANNELS
         out = np.empty((len(spec), n))  # one row per channel
-        b = five_story()
-        A, B, C, D = b.state_space()
-        dn = discretize(A, B, C, D, dt, hold="zoh")
-        Adn, Bdn = dn.Ad, dn.Bd
-        nd = b.n
-        Cacc = np.zeros((nd, 2 * nd + 1))
-        Cacc[:, : 2 * nd] = C[2 * nd : 3 * nd]
-        Cacc[:, 2 * nd] = D[2 * nd : 3 * nd, 1]
+        Adn, Bdn, Cacc, nd, kb_iso = _c2_structure(rate)
         sn = np.zeros(4 * nd)  # state + scratch (c2_control)
         npar = np.array([dt])
         eta, omega_f = float(request.params["eta"]), float(request.params["omega_f"])
-        kb_iso = float(b.K[0, 0] - (-b.K[0, 1:]).sum()) if nd > 1 else float(b.K[0, 0])
         control_mode = {"clipped-optimal": 1.0, "passive-on": 2.0, "passive-off": 0.0}
         if opts["control"] not in control_mode:
             raise ValueError(f"options.control: unknown {opts['control']!r}")

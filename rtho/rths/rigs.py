@@ -57,7 +57,7 @@ SAFE_STOP_SPEED = 0.25  # ours: ramp-down speed as a fraction of the velocity li
 SAFE_STOP_HOLD_S = 0.25  # ours: hold at rest after the ramp
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def delay_line(ring: np.ndarray, ring_index: np.ndarray, cmd: np.ndarray, out: np.ndarray) -> None:
     """Pure command delay of ring.shape[0] steps (FIFO); no delay when the ring is empty."""
     n = ring.shape[0]
@@ -70,6 +70,24 @@ def delay_line(ring: np.ndarray, ring_index: np.ndarray, cmd: np.ndarray, out: n
         out[j] = ring[p, j]
         ring[p, j] = cmd[j]
     ring_index[0] = (p + 1) % n
+
+
+@numba.njit(cache=True, error_model="numpy", _nrt=False)
+def command_extremes(last: float, commands: np.ndarray) -> tuple[float, float]:
+    """(max |c_k|, max |c_k - c_{k-1}|) over commands (c_{-1} = last), in one pass; NaN
+    propagates as in np.max."""
+    peak = 0.0
+    step = 0.0
+    prev = last
+    for c in commands:
+        a = abs(c)
+        if a > peak or a != a:
+            peak = a
+        d = abs(c - prev)
+        if d > step or d != d:
+            step = d
+        prev = c
+    return peak, step
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -172,11 +190,12 @@ class _SimRigBase:
         """Record the largest command and rate that reached the plant (fast path too)."""
         if commands.size == 0 or self.setup is None:
             return
-        seq = np.concatenate([[self._last_cmd], commands])
-        self.max_abs_command = max(self.max_abs_command, float(np.max(np.abs(commands))))
-        rate = np.max(np.abs(np.diff(seq))) * self.setup.rate_hz
+        cmds = np.ascontiguousarray(commands, dtype=np.float64).reshape(-1)
+        peak, step = command_extremes(self._last_cmd, cmds)
+        self.max_abs_command = max(self.max_abs_command, float(peak))
+        rate = step * self.setup.rate_hz
         self.max_abs_rate = max(self.max_abs_rate, float(rate))
-        self._last_cmd = float(commands[-1])
+        self._last_cmd = float(cmds[-1])
 
     def _row(self) -> int:
         rows = self._noise_rows()

@@ -146,3 +146,47 @@ def test_process_and_integrate() -> None:
     vel, disp = integrate(np.full(t.size, 2.0), dt)
     np.testing.assert_allclose(vel, 2.0 * t, atol=1e-12)
     np.testing.assert_allclose(disp, t**2, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4])
+def test_lowpass_peaks_is_bit_identical_to_filtering(order: int) -> None:
+    """The compiled peak-of-the-low-pass equals np.max(np.abs(lowpass(...))) exactly."""
+    from rtho.ground_motions import lowpass_peaks
+
+    rng = np.random.default_rng(order)
+    for rows, n, rate in ((1, 2, 1024), (3, 11, 256), (5, 3000, 1024), (6, 4000, 4096)):
+        x = rng.standard_normal((rows, n)) * 3.0
+        x[:, : n // 3] += 5.0 * np.sin(np.arange(n // 3))
+        ref = np.max(np.abs(lowpass(x, rate, order=order)), axis=-1)
+        assert np.array_equal(lowpass_peaks(x, rate, order=order), ref), (rows, n, rate)
+    x = rng.standard_normal((3, 500))
+    x[1, 100], x[2, 7] = np.nan, np.inf
+    peaks = lowpass_peaks(x, 1024)
+    assert np.isfinite(peaks[0]) and np.isnan(peaks[1]) and np.isnan(peaks[2])
+    with pytest.raises(ValueError):
+        lowpass_peaks(np.zeros((2, 1)), 1024)
+
+
+def test_process_cache_is_keyed_on_content_and_returns_copies() -> None:
+    """process() caches per (record content, scale, rate) but behaves as if it did not."""
+    from rtho import ground_motions as gmod
+
+    rng = np.random.default_rng(7)
+    gm = GroundMotion("x", 0.01, rng.standard_normal(900))
+
+    def uncached(g: GroundMotion, scale: float, rate: int) -> np.ndarray:
+        return highpass(resample(g.acc, g.dt, rate) * scale, rate)
+
+    first = process(gm, 0.3, 1024)
+    assert np.array_equal(first, uncached(gm, 0.3, 1024))
+    first[:] = 0.0  # callers may modify what they get
+    again = process(gm, 0.3, 1024)
+    assert np.array_equal(again, uncached(gm, 0.3, 1024))
+    assert not np.shares_memory(again, process(gm, 0.3, 1024))
+    assert np.array_equal(process(gm, 0.5, 1024), uncached(gm, 0.5, 1024))
+    assert np.array_equal(process(gm, 0.3, 512), uncached(gm, 0.3, 512))
+    gm.acc[10] += 1.0  # same object, new content: a new entry
+    assert np.array_equal(process(gm, 0.3, 1024), uncached(gm, 0.3, 1024))
+    for k in range(gmod.PROCESS_CACHE_SIZE + 5):
+        process(gm, 0.1 + 0.01 * k, 256)
+    assert len(gmod._PROCESSED) <= gmod.PROCESS_CACHE_SIZE

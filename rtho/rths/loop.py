@@ -1021,8 +1021,12 @@ def _run_test(
     if interrupted:
         status, reason = "interrupted", f"stopped on request at t = {done * dt:.3f} s"
     ch = Channels(dt=dt)
+    # Logged channels are float32 (the states integrate in float64): 24 bits of mantissa hold
+    # every 16- / 18-bit converter reading and every sample time k/rate exactly, and the stored
+    # test is half the size (≈ 0.75 MB per 40-s, 8-channel test, compact NPZ).
+    logged = out[:, :done].astype(np.float32)
     for i, (name, unit) in enumerate(spec):
-        ch.add(name, out[i, :done], unit)  # contiguous row views: no second copy
+        ch.add(name, logged[i], unit)
     metrics = test_metrics(ch) if done > 0 else {}
     tracking: dict[str, Any] = {}
     if "target_disp" in ch and not numerical and done > 60:

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from rtho.channels import Channels
-from rtho.ground_motions import LOWPASS_FC_HZ, lowpass_peaks
+from rtho.ground_motions import LOWPASS_FC_HZ, lowpass, lowpass_peaks
 from rtho.optimizers.base import Evaluation
 
 INVALID_OBJECTIVE = 1.0e30  # our choice: objective reported for a test with non-finite metrics
@@ -41,8 +41,12 @@ def _peak(x: np.ndarray) -> float:
     return peak if math.isfinite(peak) else math.nan
 
 
-def test_metrics(channels: Channels) -> dict[str, Any]:
-    """Peak absolute acceleration (20-Hz low-passed), peak base drift, and per-DOF peaks."""
+def test_metrics(channels: Channels, *, compiled: bool = True) -> dict[str, Any]:
+    """Peak absolute acceleration (20-Hz low-passed), peak base drift, and per-DOF peaks.
+
+    `compiled=False` filters with scipy instead of the compiled `lowpass_peaks` (bit-identical
+    peaks): the server uses it, so numba's compiler (≈ 50 MB resident) never loads there.
+    """
     if not (np.isfinite(channels.dt) and channels.dt > 0.0):
         raise ValueError(f"channels: invalid dt {channels.dt}")
     rate_hz = 1.0 / channels.dt
@@ -62,9 +66,14 @@ def test_metrics(channels: Channels) -> dict[str, Any]:
     if filtered:
         # max |lowpass(a)| of every channel at once (bit-identical to filtering then taking the
         # peak); a non-finite channel gives NaN, as its unfiltered peak does
-        peaks = lowpass_peaks(
-            np.vstack([np.asarray(channels[n], dtype=np.float64) for n in filtered]), rate_hz
-        )
+        stack = np.vstack([np.asarray(channels[n], dtype=np.float64) for n in filtered])
+        if compiled:
+            peaks = lowpass_peaks(stack, rate_hz)
+        else:
+            finite = np.all(np.isfinite(stack), axis=1)
+            peaks = np.full(len(filtered), math.nan)
+            if finite.any():
+                peaks[finite] = np.max(np.abs(lowpass(stack[finite], rate_hz)), axis=1)
         for name, peak in zip(filtered, peaks, strict=True):
             per_acc[name.removeprefix("acc_")] = float(peak)
         per_acc = {n.removeprefix("acc_"): per_acc[n.removeprefix("acc_")] for n in acc_names}

@@ -836,7 +836,7 @@ class Engine:
                 for name, values in channels.data.items():
                     if not np.all(np.isfinite(values)):
                         raise ValueError(f"channel {name!r} has non-finite samples")
-                metrics = json_safe(test_metrics(channels))
+                metrics = json_safe(test_metrics(channels, compiled=False))
             except (ChannelsFormatError, ValueError, KeyError) as exc:
                 raise queue.BadResult(f"channels: {exc}") from exc
         return Upload(meta=meta, blob=blob, metrics=metrics, sha256=digest)

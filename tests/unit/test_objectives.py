@@ -113,3 +113,20 @@ def test_case1_la02_standin_optimum_is_near_the_seed() -> None:
     assert drifts[i] < 0.02  # seed: base drift within 2 cm
     # the flat valley: both bounds are clearly worse
     assert peaks[0] > 1.5 * peaks[i] and peaks[-1] > 1.15 * peaks[i]
+
+
+def test_compiled_and_scipy_metrics_are_identical() -> None:
+    """The server's scipy filter and the agents' compiled one give bit-identical metrics."""
+    rng = np.random.default_rng(11)
+    n = 6000
+    ch = Channels(dt=1.0 / 1024)
+    ch.add("t", np.arange(n) / 1024, "s")
+    for dof in ("base", "floor1", "floor2"):
+        ch.add(f"acc_{dof}", np.cumsum(rng.normal(size=n)).astype(np.float32), "m/s^2")
+    ch.add("disp_base", rng.normal(size=n), "m")
+    assert objectives.test_metrics(ch) == objectives.test_metrics(ch, compiled=False)
+    ch.data["acc_floor1"] = ch["acc_floor1"].copy()
+    ch.data["acc_floor1"][10] = np.nan
+    a, b = objectives.test_metrics(ch), objectives.test_metrics(ch, compiled=False)
+    assert np.isnan(a["peak_abs_acc"]) and np.isnan(b["peak_abs_acc"])
+    assert a["peak_abs_acc_per_dof"]["base"] == b["peak_abs_acc_per_dof"]["base"]

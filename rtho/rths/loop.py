@@ -70,7 +70,11 @@ from rtho.structures import (
     five_story,
 )
 
-POLL_S = 0.05  # should_stop / progress polling interval in simulated time (contract)
+POLL_S = 0.05  # should_stop / progress polling interval in simulated time, paced (contract)
+# Unpaced, a test runs thousands of times faster than real time, so polling every 0.05 s of
+# simulated time would be a Python round trip every few microseconds of wall time; every
+# 1 s of simulated time is still well under a millisecond of wall time between polls.
+UNPACED_POLL_S = 1.0
 DEFAULT_OPTIONS: dict[str, Any] = {
     "compensation": True,
     "sensor_noise": True,
@@ -677,8 +681,10 @@ def _drive(
     """Run advance over 0..n; returns (steps done, abort code, interrupted, lateness, wall s)."""
     chunk = max(1, round(POLL_S / dt))
     t_start = time.perf_counter()
-    if not paced and should_stop is None and progress is None:
-        chunk = max(n, 1)  # nobody polls: one compiled call (same kernel, same numbers)
+    if not paced:
+        chunk = max(1, round(UNPACED_POLL_S / dt))
+        if should_stop is None and progress is None:
+            chunk = max(n, 1)  # nobody polls: one compiled call (same kernel, same numbers)
     if not paced:
         k = 0
         while k < n:

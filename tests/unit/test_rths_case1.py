@@ -9,7 +9,7 @@ import pytest
 
 from rtho.catalog import load_record
 from rtho.ground_motions import GroundMotion
-from rtho.rths.loop import TestRequest, default_identification, run_test
+from rtho.rths.loop import UNPACED_POLL_S, TestRequest, default_identification, run_test
 from rtho.rths.rigs import make_rig
 
 
@@ -100,11 +100,11 @@ def test_should_stop_interrupts(record: GroundMotion) -> None:
 
     def stop() -> bool:
         calls["n"] += 1
-        return calls["n"] > 20  # about 1 s of simulated time
+        return calls["n"] > 2  # unpaced, polled every UNPACED_POLL_S of simulated time
 
     res = run_test(TestRequest("two-story", "rths", {"cb": 61.4}, record, 0.1), should_stop=stop)
     assert res.status == "interrupted"
-    assert 0.9 < res.channels.n_samples / 1024 < 1.2
+    assert res.channels.n_samples / 1024 == pytest.approx(3 * UNPACED_POLL_S, abs=0.01)
 
 
 def test_paced_and_unpaced_bit_identical() -> None:

@@ -4,9 +4,9 @@ Run `python -m bench.tests_until_stop [--quick]` from the repository root. For c
 (two-story, LA02 stand-in at 10 %) and case 2 (five-story-mr, LA02 stand-in at 20 %), every
 method runs a whole study through `rtho.campaign.run_campaign` once per seed until its own stop
 rule fires; the count of tests it spent and its best design are recorded. The optimum is the best
-feasible point of a dense grid of the same objective (400 values of c_b for case 1, 60 x 60 of
-(eta, omega_f) for case 2); an answer is "within 1 %" when it is feasible and its objective is at
-most 1 % above the grid optimum.
+feasible point of a dense grid of the numerical model's objective (400 values of c_b for case 1;
+for case 2 a 20 x 20 grid of (eta, omega_f) refined around its best point, see `GRID`); an answer
+is "within 1 %" as defined below.
 
 Methods (settings are in `METHODS` / `BO_SETTINGS` and written to the JSON):
 
@@ -16,18 +16,31 @@ Methods (settings are in `METHODS` / `BO_SETTINGS` and written to the JSON):
 - `bo`: GP Bayesian optimisation (`rtho.optimizers.bo`) with the settings in `BO_SETTINGS`;
 - `bo_seeded`: the same, with `initial_points` = the numerical (OPT-SIM) optimum of the grid.
 
-Evaluation (`--mode`): "numerical" runs the OPT-SIM models (case 1: `rtho.numerical`, the exact
-linear model; case 2: `rtho.rths.loop.run_test` in numerical mode, the ideal transfer system with
-the MR damper); "rths" runs simulated RTHS tests through `run_test` (sensor noise from the
-per-test seed), in which case the grid optimum is also made of RTHS tests; "auto" picks rths when
-`rtho.rths.loop.run_test` exists. The default is numerical: a simulated RTHS test costs about
-0.5 s (case 1) and 1 s (case 2) against 0.05 s and 0.25 s numerically, and the PSO methods spend
-60-150 tests per seed, so 20 seeds of PSO in rths mode take far more than the 4-minute budget
-(measured; `--mode rths --methods bo,bo_seeded` is the affordable RTHS run). Processed records are cached, and in
-numerical mode identical designs are evaluated once (the model is deterministic, so a repeat
-would give the same numbers); a cached evaluation still counts as a test. The grid optimum is
-stored in `bench/results/reference_optimum_<case>_<mode>.json` under a fingerprint of the study and of the
-model sources, so it is recomputed only when the model changes (`--refresh-reference` forces it).
+Evaluation (`--mode`, default "rths", the mode whose figures the README reports): "rths" runs
+every test of every study as a simulated RTHS test, the same request as `rtho simulate --mode
+rths` and `rtho optimize` (`rtho.rths.loop.run_test`, mode rths, rig sim-shake-table for case 1
+and sim-actuator-mr for case 2, the spec's RTHS options, sensor noise and plant perturbations
+from the per-test seed); the optimizers see only these measurements and stop by their own rules.
+"numerical" runs every test on the OPT-SIM models (case 1: `rtho.numerical`, the exact linear
+model; case 2: `run_test` in numerical mode, the ideal transfer system with the MR damper).
+"auto" picks rths when `rtho.rths.loop.run_test` exists.
+
+What "within 1 %" compares, in both modes: the design a study reports as its best (ranked by its
+own measurements, so in rths mode by simulated RTHS) is re-scored on the numerical model with the
+spec's record and scale; it counts when it is feasible there and its numerical peak acceleration
+is at most 1 % above the optimum of the numerical dense grid. So in rths mode the figure shows
+whether testing on the rig leads to the model's optimum, and the RTHS-vs-numerical error of the
+plant (case 2 under clipped-optimal control: about +24 %) enters only through the design the
+study picked; the study's own measured objective is kept as `measured_objective`. Seeded BO
+starts at the numerical grid optimum (the OPT-SIM answer).
+
+Cheap but honest: processed records are cached; a numerical test is evaluated once per design
+(the model is deterministic); a simulated RTHS test is reused only for the same design, record and
+per-test seed (its noise comes from that seed), which in practice never repeats inside a study; a
+cached evaluation still counts as a test. Seeds run in `--workers` processes (default 2). The grid
+optimum is stored in `bench/results/reference_optimum_<case>_numerical.json` under a fingerprint
+of the study and of the model sources, so it is recomputed only when the model changes
+(`--refresh-reference` forces it).
 
 Writes `bench/results/tests_until_stop.json` and prints a markdown table: median tests and their
 spread (min / IQR / max) over the seeds, and how many seeds ended within 1 %.
@@ -80,8 +93,14 @@ TARGET_WITHIN = 19  # of 20 seeds
 #: BO settings per case (ours, tuned for this bench; every value explicit so that a change of the
 #: optimizer's defaults does not change the bench). Case 1: EI below 0.3 % of the best objective
 #: once (patience 1) is enough for the 1 % target on its flat optimum. Case 2: its optimum is a
-#: narrow, rugged valley in (eta, omega_f); the looser case-1 rule stopped 1-37 % above it in
-#: tuning, so the tolerance is 0.1 % with patience 2 (more tests, more seeds within 1 %).
+#: narrow, rugged, diagonal valley in (eta, omega_f). The global phase uses the case-1 rule and
+#: hands over to the trust-region phase (`rtho.optimizers.bo`), whose EI tolerance is 0.03 % so
+#: that the trust-region rule (shrink to 1.25 % of the range) ends the study: a global-only rule
+#: (0.1 %, patience 2) stopped 1-37 % above the optimum in 9-11 of 20 seeds. omega_f (0.5-15
+#: rad/s, a factor 30) is searched on a log scale, the rule for a positive frequency spanning
+#: more than a decade. The same rules for both cases except these two; the other local-phase
+#: values are the optimizer's defaults, written out.
+#: Both cases: the GP noise is capped at 1e-2 of the normalised variance (default).
 BO_SETTINGS: dict[str, dict[str, Any]] = {
     "two-story": {
         "n_initial": 4,
@@ -89,21 +108,42 @@ BO_SETTINGS: dict[str, dict[str, Any]] = {
         "patience": 1,
         "x_tolerance": 1e-3,
         "max_evaluations": 40,
+        "noise_level_max": 1e-2,
+        "local_length": 0.1,
+        "local_min_length": 0.0125,
+        "local_failures": 2,
+        "local_expand": 2.0,
+        "local_ei_tolerance": None,
     },
     "five-story-mr": {
         "n_initial": 6,
-        "ei_tolerance": 1e-3,
-        "patience": 2,
+        "ei_tolerance": 3e-3,
+        "patience": 1,
         "x_tolerance": 1e-3,
         "max_evaluations": 40,
+        "noise_level_max": 1e-2,
+        "local_length": 0.1,
+        "local_min_length": 0.0125,
+        "local_failures": 2,
+        "local_expand": 2.0,
+        "local_ei_tolerance": 3e-4,
+        "log_variables": ["omega_f"],
     },
 }
 #: seeded BO (overrides on top of BO_SETTINGS; initial_points is added per run): the OPT-SIM
 #: optimum is the one initial point, and a proposal within 3 % of the range of a tested design
-#: ends the study (re-testing so close adds nothing but noise in RTHS; ours)
+#: counts as low (re-testing so close adds nothing but noise in RTHS; ours): it ends the global
+#: phase and halves the trust region; the local EI tolerance is the global one (the start is
+#: the model's optimum, the tests are spent on the model's error)
 BO_SEEDED_SETTINGS: dict[str, dict[str, Any]] = {
     "two-story": {"n_initial": 1, "ei_tolerance": 3e-3, "patience": 1, "x_tolerance": 0.03},
-    "five-story-mr": {"n_initial": 1, "ei_tolerance": 3e-3, "patience": 1, "x_tolerance": 0.03},
+    "five-story-mr": {
+        "n_initial": 1,
+        "ei_tolerance": 3e-3,
+        "patience": 1,
+        "x_tolerance": 0.03,
+        "local_ei_tolerance": None,
+    },
 }
 METHODS = ("pso", "spso2011", "bo", "bo_seeded")
 
@@ -174,12 +214,12 @@ class Evaluator:
         return (task.record_id, task.scale, *sorted(task.params.items()))
 
     def __call__(self, task: TestTask) -> dict[str, Any]:
-        if self.mode == "numerical":
-            key = self._key(task)
-            if key not in self.cache:
-                self.cache[key] = self._run(task)
-            return self.cache[key]
-        return self._run(task)
+        # numerical: deterministic, one run per design and record; rths: the plant and sensor
+        # noise come from the per-test seed, so a result is reused only for the same seed
+        key = self._key(task) if self.mode == "numerical" else (*self._key(task), task.seed)
+        if key not in self.cache:
+            self.cache[key] = self._run(task)
+        return self.cache[key]
 
     def _run(self, task: TestTask) -> dict[str, Any]:
         self.n_runs += 1
@@ -195,6 +235,7 @@ class Evaluator:
             return {"peak_abs_acc": m["peak_abs_acc"], "peak_drift": m["peak_drift"]}
         from rtho.rths.loop import TestRequest, run_test
 
+        # the same request as `rtho simulate` / `rtho optimize` (rtho.commands._evaluator)
         result = run_test(
             TestRequest(
                 case=self.case,
@@ -204,6 +245,7 @@ class Evaluator:
                 scale=task.scale,
                 rate_hz=RATE_HZ,
                 seed=task.seed,
+                options=base_spec(self.case, self.mode).options.model_dump(),
             )
         )
         m = result.metrics or {}
@@ -214,14 +256,23 @@ class Evaluator:
 
 # --- per-process state (set before the worker pool forks) ---------------------------------------
 
-_EVALUATORS: dict[str, Evaluator] = {}
+_EVALUATORS: dict[tuple[str, str], Evaluator] = {}
 _OPTIMA: dict[str, dict[str, Any]] = {}
 
 
 def _evaluator(case: str, mode: str) -> Evaluator:
-    if case not in _EVALUATORS:
-        _EVALUATORS[case] = Evaluator(case, mode)
-    return _EVALUATORS[case]
+    if (case, mode) not in _EVALUATORS:
+        _EVALUATORS[(case, mode)] = Evaluator(case, mode)
+    return _EVALUATORS[(case, mode)]
+
+
+def numerical_check(case: str, params: dict[str, float]) -> Evaluation:
+    """A design scored on the numerical (OPT-SIM) model: what "within 1 %" is judged on."""
+    spec = base_spec(case, "numerical")
+    assert spec.records is not None and spec.constraint is not None
+    ref = spec.records[0]
+    m = _evaluator(case, "numerical")(TestTask(0, 0, 0, params, ref.id, float(ref.scale), 0))
+    return score_candidate(dict(params), [m], spec.constraint.limit_m)
 
 
 # --- the dense-grid optimum ---------------------------------------------------------------------
@@ -413,14 +464,20 @@ def method_settings(case: str, method: str, optimum: dict[str, Any] | None) -> t
 
 
 def run_one(args: tuple[str, str, str, int]) -> dict[str, Any]:
-    """One study: a method under a seed, until its own stop rule."""
+    """One study: a method under a seed, until its own stop rule.
+
+    The study runs in `mode` (every test numerical or simulated RTHS); its answer is the design
+    it reports as best (ranked by its own measurements), re-scored on the numerical model and
+    compared with the numerical dense-grid optimum.
+    """
     case, mode, method, seed = args
     optimum = _OPTIMA[case]
     name, settings = method_settings(case, method, optimum)
     spec = base_spec(case, mode, name, seed, settings)
     started = time.perf_counter()
     result = run_campaign(spec, _evaluator(case, mode))
-    best = result.best
+    measured = result.best
+    best = None if measured is None else numerical_check(case, measured.params)
     f_star = float(optimum["best_objective"])
     error = None if best is None else (best.objective - f_star) / abs(f_star)
     return {
@@ -433,6 +490,8 @@ def run_one(args: tuple[str, str, str, int]) -> dict[str, Any]:
         "best_params": None if best is None else best.params,
         "best_objective": None if best is None else best.objective,
         "feasible": None if best is None else best.feasible,
+        "measured_objective": None if measured is None else measured.objective,
+        "measured_feasible": None if measured is None else measured.feasible,
         "error": error,
         "within": bool(
             best is not None and best.feasible and error is not None and error <= WITHIN
@@ -445,6 +504,11 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Median, quartiles and range of the tests until stop; count within 1 %."""
     tests = sorted(r["n_tests"] for r in runs)
     errors = [r["error"] for r in runs if r["error"] is not None]
+    gaps = [
+        r["measured_objective"] / r["best_objective"] - 1.0
+        for r in runs
+        if r.get("measured_objective") is not None and r.get("best_objective")
+    ]
     q = np.percentile(tests, [25, 75]).tolist() if tests else [None, None]
     return {
         "n_seeds": len(runs),
@@ -456,6 +520,9 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "within_1pct": sum(r["within"] for r in runs),
         "within_1pct_best_known": sum(bool(r.get("within_best_known")) for r in runs),
         "error_median_pct": 100 * statistics.median(errors) if errors else None,
+        # the study's own measurement of its answer against that answer's numerical score
+        # (0 in numerical mode; the plant's RTHS-vs-numerical difference in rths mode)
+        "measured_vs_numerical_median_pct": 100 * statistics.median(gaps) if gaps else None,
         "error_max_pct": 100 * max(errors) if errors else None,
         "stop_reasons": {
             s: sum(r["stop_reason"] == s for r in runs)
@@ -506,7 +573,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="5 seeds instead of 20 (smoke run)")
     parser.add_argument("--seeds", type=int, default=None, help="number of seeds (default 20)")
     parser.add_argument("--seed-offset", type=int, default=0, help="first seed (default 0)")
-    parser.add_argument("--mode", choices=["auto", "numerical", "rths"], default="numerical")
+    parser.add_argument("--mode", choices=["auto", "numerical", "rths"], default="rths")
     parser.add_argument("--cases", default="two-story,five-story-mr")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
@@ -544,13 +611,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         assert spec.records is not None
         ref = spec.records[0]
         lo = {k: v.lower for k, v in CASES[case].variables.items()}
-        Evaluator(case, mode)(TestTask(0, 0, 0, lo, ref.id, float(ref.scale), 0))
+        for m in {mode, "numerical"}:
+            Evaluator(case, m)(TestTask(0, 0, 0, lo, ref.id, float(ref.scale), 0))
 
     ctx = mp.get_context("fork")
     optima: dict[str, Any] = {}
     with ctx.Pool(args.workers) as pool:
         for case in cases:
-            optima[case] = reference_optimum(case, mode, pool, args.refresh_reference)
+            # the optimum is always the numerical model's (OPT-SIM) dense grid
+            optima[case] = reference_optimum(case, "numerical", pool, args.refresh_reference)
     _OPTIMA.update(optima)
     t_ref = time.perf_counter() - started
     if args.reference_only:
@@ -566,7 +635,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs = pool.map(run_one, jobs, chunksize=1)
     wall = time.perf_counter() - started
 
-    # the grid's optimum is not the true one: check against the best known value too
+    # the grid's optimum is not the true one: check against the best known value too (the
+    # best numerical objective of any reported answer)
     for case in cases:
         found = [r["best_objective"] for r in runs if r["case"] == case and r["feasible"]]
         best_known = min([float(optima[case]["best_objective"]), *found])
@@ -586,9 +656,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         "bench": "tests_until_stop",
         "mode": mode,
         "mode_note": (
-            "simulated RTHS tests (rtho.rths.loop.run_test, mode rths)"
+            "every test of every study is a simulated RTHS test (rtho.rths.loop.run_test, mode "
+            "rths, rig sim-shake-table / sim-actuator-mr, the spec's RTHS options, noise from "
+            "the per-test seed); the optimizers rank designs by these measurements"
             if mode == "rths"
-            else "numerical models (case 1: rtho.numerical; case 2: run_test numerical)"
+            else "every test numerical (case 1: rtho.numerical; case 2: run_test numerical)"
+        ),
+        "within_note": (
+            "within 1 %: the design each study reports as best (chosen by its own, "
+            f"{mode}, measurements) is re-scored on the numerical model (OPT-SIM, the "
+            "spec's record and scale); it counts when that design is feasible there and "
+            "its numerical peak acceleration is at most 1 % above the numerical dense-grid "
+            "optimum ('optimum'). 'best_objective' / 'error' in 'runs' are these numerical "
+            "figures; 'measured_objective' is what the study itself measured."
         ),
         "n_seeds": n_seeds,
         "workers": args.workers,

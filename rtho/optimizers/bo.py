@@ -1,6 +1,9 @@
 """Bayesian optimisation with Gaussian processes and constrained expected improvement.
 
-Everything runs in normalised coordinates [0, 1]^d. Two scikit-learn GaussianProcessRegressors
+Everything runs in a search cube [0, 1]^d: each variable is scaled linearly between its bounds,
+or logarithmically for the variables named in `log_variables` (a positive scale variable spanning
+more than a decade, such as a corner frequency, whose behaviour changes per octave rather than
+per rad/s; default none, the caller names them). Two scikit-learn GaussianProcessRegressors
 (Matern 5/2 with one length scale per variable (ARD) x a constant, + a WhiteKernel for test
 noise, `normalize_y=True`) model
 
@@ -14,6 +17,12 @@ noise, `normalize_y=True`) model
   probability of feasibility is P(g(x) <= `feasibility_margin`), default 1e-3 = 0.1 % over the
   limit (ours); the best design is still chosen by the measured feasibility (Deb's rules).
 
+The WhiteKernel's noise variance (in units of the normalised objective's variance) is bounded
+above by `noise_level_max` (default 1e-2, ours: about 10 % of the objective's spread as a
+standard deviation, more than a simulated RTHS test's scatter). An unbounded noise term (the
+earlier bound was 1e-1) lets the likelihood explain a narrow, rugged valley as noise; the GP
+then smooths the valley away and EI stops before it is explored.
+
 The acquisition is EI(x) x P(feasible | x), constrained expected improvement (Schonlau, Welch and
 Jones 1998; Gardner et al. 2014) over the best feasible objective; while no feasible design is
 known it is P(feasible | x) alone. It is maximised over `n_candidates` uniform random points (d is
@@ -25,18 +34,37 @@ The initial design is a seeded Latin hypercube (scipy.stats.qmc) of `n_initial` 
 2d + 2: 4 for one variable, 6 for two; ours), asked as one batch; `initial_points` replace its
 first points (a model-informed start, e.g. from an OPT-SIM optimum).
 
-Stop rules, checked after each `tell()`:
+Two phases and the stop rules, checked after each `tell()`:
 
-- `max_evaluations` (default 40, ours): that many designs were told;
-- `ei_below_tolerance`: for `patience` (default 2) consecutive proposals, the maximum
-  acquisition is below `ei_tolerance` x |best feasible objective| (default 1e-4, ours: the seed
-  notes a flat optimum, and on case 1 a tolerance of 1e-3 stopped 0.2 % above the optimum that
-  1e-4 reached in 18 tests) or the proposal lies within `x_tolerance` (default 1e-3 of the
-  range in every coordinate, ours) of a design already tested (re-testing it would add nothing
-  but noise; this also ends the boundary-hugging that constrained EI shows when the optimum
-  sits on the constraint).
+- a proposal is "low" when its acquisition is below `ei_tolerance` x |best feasible objective|
+  (default 1e-4, ours: the seed notes a flat optimum, and on case 1 a tolerance of 1e-3 stopped
+  0.2 % above the optimum that 1e-4 reached in 18 tests), or when it lies within `x_tolerance`
+  (default 1e-3 of the search cube in every coordinate, ours) of a design already tested (re-testing
+  it would add nothing but noise; this also ends the boundary-hugging that constrained EI shows
+  when the optimum sits on the constraint). A random proposal (fewer than two usable
+  observations, acquisition = inf) is never low: with no model there is nothing to repeat;
+- global phase: GPs on every observation, candidates in the whole cube. After `patience`
+  (default 2) consecutive low proposals the global search is done; with `local_length` = 0 (or
+  no feasible design) the study stops there (`ei_below_tolerance`), otherwise it turns to
+- local phase (a trust region around the incumbent; ours, after TuRBO, Eriksson et al. 2019,
+  reduced to one region and no restarts): a box of half-width L = `local_length` (default 0.1 of
+  the cube) centred on the best feasible design. Its GPs are fitted on the observations within
+  2 L of the incumbent (at least its 2 d + 2 nearest), so their length scales and the
+  normalisation of the objective are those of the neighbourhood, not of the whole domain where
+  the valley is a small detail; EI is maximised inside the box. A low proposal halves L without
+  a test, where "low" uses `local_ei_tolerance` when it is set (default None: `ei_tolerance`; a
+  smaller value lets the trust-region rule, not a local EI that a narrow valley keeps small, end
+  the study); `local_failures` (default 2) consecutive local tests that do not improve the
+  incumbent by more than `local_improvement` (default 0.1 %) halve L too; an improvement moves
+  the box with the incumbent and widens it by `local_expand` (default 2, as TuRBO), at most to
+  2 x `local_length`, so that the box can travel along a valley. The study stops (`ei_below_tolerance`) when L falls below
+  `local_min_length` (default 0.0125, three halvings): the incumbent has then been re-confirmed
+  against the local model at every scale down to about 1 % of the range, so the stop rule ties
+  to a 1 % answer rather than to the global model alone;
+- `max_evaluations` (default 40, ours): that many designs were told.
 
-The state holds every observation, the pending proposal, the counters and the RNG state; the GPs
+The state holds every observation, the pending proposal, the phase, the trust-region size, the
+counters and the RNG state; the GPs
 are refitted from the observations with a `random_state` derived from the seed and the number of
 observations, so a JSON round-trip continues identically.
 """
@@ -60,6 +88,7 @@ from rtho.optimizers.base import (
     Optimizer,
     denormalise,
     finite_or_none,
+    normalise,
     rng_state_from_json,
     rng_state_to_json,
 )
@@ -85,19 +114,31 @@ class BOSettings(BaseModel):
     x_tolerance: float = Field(default=1e-3, ge=0.0, le=1.0)
     feasibility_margin: float = Field(default=1e-3, gt=0.0, le=1.0)
     initial_points: list[dict[str, float]] | None = None
+    noise_level_max: float = Field(default=1e-2, gt=0.0, le=1.0)
+    local_length: float = Field(default=0.1, ge=0.0, le=0.5)
+    local_min_length: float = Field(default=0.0125, gt=0.0, le=0.5)
+    local_improvement: float = Field(default=1e-3, ge=0.0)
+    local_failures: int = Field(default=2, ge=1, le=100)
+    local_expand: float = Field(default=2.0, ge=1.0, le=4.0)
+    local_ei_tolerance: float | None = Field(default=None, ge=0.0)
+    log_variables: list[str] = Field(default_factory=list)
 
 
-def make_kernel(dim: int) -> Kernel:
+def make_kernel(dim: int, noise_level_max: float = 1e-2) -> Kernel:
     """Constant x Matern 5/2 (ARD) + white noise, on normalised inputs and normalised outputs."""
     return ConstantKernel(1.0, (1e-3, 1e3)) * Matern(
         length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e2), nu=2.5
-    ) + WhiteKernel(noise_level=1e-6, noise_level_bounds=(1e-10, 1e-1))
+    ) + WhiteKernel(
+        noise_level=min(1e-6, noise_level_max), noise_level_bounds=(1e-10, noise_level_max)
+    )
 
 
-def fit_gp(x: np.ndarray, y: np.ndarray, random_state: int) -> GaussianProcessRegressor:
+def fit_gp(
+    x: np.ndarray, y: np.ndarray, random_state: int, noise_level_max: float = 1e-2
+) -> GaussianProcessRegressor:
     """Fit a GP with hyperparameters by maximum likelihood (deterministic for a random_state)."""
     gp = GaussianProcessRegressor(
-        kernel=make_kernel(x.shape[1]),
+        kernel=make_kernel(x.shape[1], noise_level_max),
         normalize_y=True,
         n_restarts_optimizer=1,  # ours: one random restart besides the start
         random_state=random_state,
@@ -144,7 +185,16 @@ class BayesianOptimizer(Optimizer):
         self.cfg = cfg
         self.dim = len(self.bounds)
         self.rng = np.random.Generator(np.random.PCG64(self.seed))
-        starts = check_initial_points(cfg.initial_points, self.bounds, "initial_points")
+        for name_ in cfg.log_variables:
+            if name_ not in self.bounds:
+                raise ValueError(f"log_variables: {name_!r} is not a variable")
+            if self.bounds[name_][0] <= 0.0:
+                raise ValueError(f"log_variables: {name_!r} needs a positive lower bound")
+        self.log_mask = np.array([k in cfg.log_variables for k in self.bounds], dtype=bool)
+        starts = [
+            self._to_unit(denormalise(z, self.bounds))
+            for z in check_initial_points(cfg.initial_points, self.bounds, "initial_points")
+        ]
         n_init = cfg.n_initial if cfg.n_initial is not None else 2 * self.dim + 2
         if len(starts) > cfg.max_evaluations:
             raise ValueError(
@@ -159,6 +209,9 @@ class BayesianOptimizer(Optimizer):
         self.evaluations: list[Evaluation] = []
         self.low_count = 0
         self.last_acquisition: float | None = None
+        self.phase = "global"
+        self.tr_length = cfg.local_length
+        self.fail_count = 0
 
     # -- ask / tell -------------------------------------------------------------------------
 
@@ -166,7 +219,7 @@ class BayesianOptimizer(Optimizer):
         """The pending batch (the initial design first), denormalised; idempotent until tell."""
         if self.done:
             return []
-        return [denormalise(row, self.bounds) for row in self.pending]
+        return [self._from_unit(row) for row in self.pending]
 
     def tell(self, evaluations: list[Evaluation]) -> None:
         """Store the observations, then propose the next batch and apply the stop rules."""
@@ -174,30 +227,106 @@ class BayesianOptimizer(Optimizer):
             raise ValueError(
                 f"tell: expected {len(self.pending)} evaluations, got {len(evaluations)}"
             )
+        before = self.best
         self.x_obs.extend(self.pending)
         self.evaluations.extend(evaluations)
         self._record(evaluations)
         self.iteration += 1
         self.pending = []
+        if self.phase == "local":
+            if self._improved(before):
+                self.fail_count = 0
+                self.tr_length = min(
+                    self.cfg.local_expand * self.tr_length, 2.0 * self.cfg.local_length
+                )
+            else:
+                self.fail_count += 1
+                if self.fail_count >= self.cfg.local_failures:
+                    self.tr_length *= 0.5  # local tests that did not improve: shrink
+                    self.fail_count = 0
         remaining = self.cfg.max_evaluations - self.n_told
         if remaining <= 0:
             self.stop_reason = "max_evaluations"
             return
-        points, acq, scale = self._propose(min(self.cfg.batch_size, remaining))
-        self.last_acquisition = acq
-        gap = self._nearest_distance(points[0])
-        if (scale is not None and acq < self.cfg.ei_tolerance * scale) or (
-            gap < self.cfg.x_tolerance
-        ):
-            self.low_count += 1
-        else:
-            self.low_count = 0
-        if self.low_count >= self.cfg.patience:
-            self.stop_reason = "ei_below_tolerance"
-            return
-        self.pending = points
+        self.pending = self._next_batch(min(self.cfg.batch_size, remaining))
+
+    def _improved(self, before: Evaluation | None) -> bool:
+        """Did the last batch improve the incumbent by more than `local_improvement`?"""
+        best = self.best
+        if best is None or best is before:
+            return False
+        if before is None or not (before.feasible and math.isfinite(before.objective)):
+            return True
+        return best.objective < before.objective - self.cfg.local_improvement * abs(
+            before.objective
+        )
+
+    def _is_low(self, z: list[float], acq: float, scale: float | None) -> bool:
+        """Is a proposal not worth a test (acquisition below tolerance, or a repeat)?"""
+        if not math.isfinite(acq):
+            return False  # random exploration (too few data for a model): never a repeat
+        tol = self.cfg.ei_tolerance
+        if self.phase == "local" and self.cfg.local_ei_tolerance is not None:
+            tol = self.cfg.local_ei_tolerance
+        if scale is not None and acq < tol * scale:
+            return True
+        return self._nearest_distance(z) < self.cfg.x_tolerance
+
+    def _next_batch(self, batch: int) -> list[list[float]]:
+        """The next proposal under the two-phase rule; sets `stop_reason` when it is done."""
+        while True:
+            if self.phase == "global":
+                points, acq, scale = self._propose(batch)
+                self.last_acquisition = acq
+                self.low_count = self.low_count + 1 if self._is_low(points[0], acq, scale) else 0
+                if self.low_count < self.cfg.patience:
+                    return points
+                self.low_count = 0
+                if self.cfg.local_length <= 0.0 or not self._has_feasible():
+                    self.stop_reason = "ei_below_tolerance"
+                    return []
+                self.phase = "local"
+                self.tr_length = self.cfg.local_length
+                continue
+            if self.tr_length < self.cfg.local_min_length:
+                self.stop_reason = "ei_below_tolerance"
+                return []
+            points, acq, scale = self._propose(batch, local=True)
+            self.last_acquisition = acq
+            if self._is_low(points[0], acq, scale):
+                self.tr_length *= 0.5  # nothing worth a test at this size: look closer
+                self.fail_count = 0
+                continue
+            return points
+
+    def _has_feasible(self) -> bool:
+        return any(ev.feasible and math.isfinite(ev.objective) for ev in self.evaluations)
 
     # -- acquisition --------------------------------------------------------------------------
+
+    def _local_box(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Trust region around the incumbent: (centre, lower corner, upper corner)."""
+        assert self.best is not None
+        centre = np.asarray(self._to_unit(self.best.params), dtype=float)
+        lo = np.clip(centre - self.tr_length, 0.0, 1.0)
+        hi = np.clip(centre + self.tr_length, 0.0, 1.0)
+        return centre, lo, hi
+
+    def _to_unit(self, params: dict[str, float]) -> list[float]:
+        """A design in the search cube: linear in each variable, logarithmic in `log_variables`."""
+        z = np.asarray(normalise(params, self.bounds), dtype=float)
+        for i, (k, (lo, hi)) in enumerate(self.bounds.items()):
+            if self.log_mask[i]:
+                z[i] = math.log(max(float(params[k]), lo) / lo) / math.log(hi / lo)
+        return np.clip(z, 0.0, 1.0).tolist()
+
+    def _from_unit(self, z: list[float]) -> dict[str, float]:
+        """Inverse of `_to_unit` (clipped into the bounds)."""
+        out = denormalise(z, self.bounds)
+        for i, (k, (lo, hi)) in enumerate(self.bounds.items()):
+            if self.log_mask[i]:
+                out[k] = min(max(lo * (hi / lo) ** float(z[i]), lo), hi)
+        return out
 
     def _nearest_distance(self, z: list[float]) -> float:
         """Largest-coordinate distance from `z` to the nearest observation (normalised)."""
@@ -209,24 +338,39 @@ class BayesianOptimizer(Optimizer):
     def _gp_seed(self, k: int) -> int:
         return int((self.seed * 1_000_003 + 7919 * self.n_told + k) % 2**32)
 
-    def _propose(self, batch: int) -> tuple[list[list[float]], float, float | None]:
-        """Next batch, max acquisition of its first point, and the stop-rule scale (or None)."""
+    def _propose(
+        self, batch: int, local: bool = False
+    ) -> tuple[list[list[float]], float, float | None]:
+        """Next batch, max acquisition of its first point, and the stop-rule scale (or None).
+
+        Global: GPs on every observation, candidates in the whole cube. Local: GPs on the
+        observations near the incumbent (within twice the trust-region half-width, at least the
+        2 d + 2 nearest), candidates in the trust region.
+        """
         x = np.asarray(self.x_obs, dtype=float)
-        obj = np.array([ev.objective for ev in self.evaluations], dtype=float)
-        feas = np.array(
-            [ev.feasible and math.isfinite(ev.objective) for ev in self.evaluations], dtype=bool
-        )
+        evals = self.evaluations
+        lo, hi = np.zeros(self.dim), np.ones(self.dim)
+        if local:
+            centre, lo, hi = self._local_box()
+            dist = np.abs(x - centre).max(axis=1)
+            n_min = min(len(x), 2 * self.dim + 2)
+            keep = dist <= 2.0 * self.tr_length
+            keep[np.argsort(dist, kind="stable")[:n_min]] = True
+            x = x[keep]
+            evals = [ev for ev, k in zip(evals, keep, strict=True) if k]
+        obj = np.array([ev.objective for ev in evals], dtype=float)
+        feas = np.array([ev.feasible and math.isfinite(ev.objective) for ev in evals], dtype=bool)
         finite = np.isfinite(obj) & (np.abs(obj) < SENTINEL_OBJECTIVE)
         if finite.sum() < 2:
-            pts = self.rng.random((batch, self.dim))
+            pts = lo + (hi - lo) * self.rng.random((batch, self.dim))
             return pts.tolist(), math.inf, None
         x_f, y_f = x[finite], obj[finite]
-        gp_f = fit_gp(x_f, y_f, self._gp_seed(0))
+        gp_f = fit_gp(x_f, y_f, self._gp_seed(0), self.cfg.noise_level_max)
 
         gp_g: GaussianProcessRegressor | None = None
         x_g = y_g = None
         if not feas.all():
-            viol = np.array([ev.violation for ev in self.evaluations], dtype=float)
+            viol = np.array([ev.violation for ev in evals], dtype=float)
             bad = ~feas
             vbad = viol[bad]
             usable = np.isfinite(vbad) & (vbad > 0) & (vbad < SENTINEL_VIOLATION)
@@ -237,7 +381,7 @@ class BayesianOptimizer(Optimizer):
             g = np.zeros(len(x))
             g[bad] = vbad
             x_g, y_g = x, g
-            gp_g = fit_gp(x_g, y_g, self._gp_seed(1))
+            gp_g = fit_gp(x_g, y_g, self._gp_seed(1), self.cfg.noise_level_max)
 
         best = float(obj[feas].min()) if feas.any() else None
         scale: float | None = None
@@ -260,7 +404,7 @@ class BayesianOptimizer(Optimizer):
                 mu, sd = gp_f.predict(z, return_std=True)
                 return expected_improvement(mu, sd, best) * pof
 
-            z_best, a_best = self._maximise(acquisition)
+            z_best, a_best = self._maximise(acquisition, lo, hi)
             if k == 0:
                 first_acq = a_best
             points.append(z_best.tolist())
@@ -282,9 +426,11 @@ class BayesianOptimizer(Optimizer):
                     best = float(mu_new[0]) if best is None else min(best, float(mu_new[0]))
         return points, float(first_acq), scale
 
-    def _maximise(self, acquisition: Any) -> tuple[np.ndarray, float]:
-        """Dense random candidates, then L-BFGS-B from the three best."""
-        cand = self.rng.random((self.cfg.n_candidates, self.dim))
+    def _maximise(
+        self, acquisition: Any, lo: np.ndarray, hi: np.ndarray
+    ) -> tuple[np.ndarray, float]:
+        """Dense random candidates in the box [lo, hi], then L-BFGS-B from the three best."""
+        cand = lo + (hi - lo) * self.rng.random((self.cfg.n_candidates, self.dim))
         values = acquisition(cand)
         order = np.argsort(-values, kind="stable")
         z_best, a_best = cand[order[0]].copy(), float(values[order[0]])
@@ -293,10 +439,10 @@ class BayesianOptimizer(Optimizer):
                 lambda z: -float(acquisition(z)[0]),
                 cand[i],
                 method="L-BFGS-B",
-                bounds=[(0.0, 1.0)] * self.dim,
+                bounds=list(zip(lo.tolist(), hi.tolist(), strict=True)),
             )
             if np.all(np.isfinite(res.x)) and -float(res.fun) > a_best:
-                z_best, a_best = np.clip(res.x, 0.0, 1.0), -float(res.fun)
+                z_best, a_best = np.clip(res.x, lo, hi), -float(res.fun)
         return z_best, a_best
 
     # -- state --------------------------------------------------------------------------------
@@ -311,6 +457,9 @@ class BayesianOptimizer(Optimizer):
                 ],
                 "pending": [list(p) for p in self.pending],
                 "low_count": self.low_count,
+                "phase": self.phase,
+                "tr_length": self.tr_length,
+                "fail_count": self.fail_count,
                 "last_acquisition": None
                 if self.last_acquisition is None
                 else finite_or_none(self.last_acquisition),
@@ -325,6 +474,9 @@ class BayesianOptimizer(Optimizer):
         self.evaluations = [Evaluation.from_dict(o["evaluation"]) for o in state["observations"]]
         self.pending = [[float(v) for v in p] for p in state["pending"]]
         self.low_count = int(state["low_count"])
+        self.phase = str(state.get("phase", "global"))
+        self.tr_length = float(state.get("tr_length", self.cfg.local_length))
+        self.fail_count = int(state.get("fail_count", 0))
         la = state.get("last_acquisition")
         self.last_acquisition = None if la is None else float(la)
         self.rng.bit_generator.state = rng_state_from_json(state["rng_state"])

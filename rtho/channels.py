@@ -9,21 +9,26 @@ Two NPZ encodings, both lossless and both read by `from_npz_bytes`:
 - plain (`to_npz_bytes()`): one array per channel, readable with `numpy.load` alone; what
   downloads and `rtho simulate --export` give;
 - compact (`to_npz_bytes(compact=True)`): each channel's bytes are shuffled (all first bytes,
-  then all second bytes, ...) before deflate, the filter HDF5 and Blosc call "shuffle". Sampled
-  signals vary slowly, so their high bytes repeat and compress far better: about 0.75 MB for a
-  40-s, 8-channel float32 test against 1.1 MB plain. Agents upload and the server stores this
-  form; `meta["encoding"]` names the shuffled entries with their dtype.
+  then all second bytes, ...), the filter HDF5 and Blosc call "shuffle". Sampled signals vary
+  slowly, so their high-order bytes repeat and deflate well (level 1), while the low-order half
+  is measurement noise that deflate shrinks by only ≈ 11 % at most of the encoding time, so it is
+  stored as is (entry `ch_<i>_low`): about 0.84 MB for a 40-s, 8-channel float32 test against
+  1.1 MB plain, in a fifth of the time. Agents upload and the server stores this form;
+  `meta["encoding"]` names each shuffled entry with its dtype and number of low planes. Entries
+  carry a fixed date, so the same channels always give the same bytes (and checksum).
 """
 
 from __future__ import annotations
 
 import io
 import json
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
 META_KEY = "__meta__"
+LOW_SUFFIX = "_low"  # compact form: a channel's low-order byte planes, stored, not deflated
 
 
 class ChannelsFormatError(ValueError):
@@ -71,22 +76,36 @@ class Channels:
         `compact` byte-shuffles every channel before compression (see the module docstring).
         """
         meta: dict[str, object] = {"dt": self.dt, "units": self.units, "order": self.names()}
-        arrays: dict[str, np.ndarray] = {}
-        encoding: dict[str, str] = {}
+        if not compact:
+            buf = io.BytesIO()
+            arrays = {f"ch_{i}": v for i, v in enumerate(self.data.values())}
+            np.savez_compressed(
+                buf, **{META_KEY: np.frombuffer(json.dumps(meta).encode(), np.uint8)}, **arrays
+            )
+            return buf.getvalue()
+        entries: list[tuple[str, np.ndarray, bool]] = []  # name, array, deflate?
+        encoding: dict[str, dict[str, object]] = {}
         for i, values in enumerate(self.data.values()):
             key = f"ch_{i}"
-            if compact and values.dtype.kind in "fiu" and values.dtype.itemsize > 1:
+            if values.dtype.kind in "fiu" and values.dtype.itemsize > 1:
                 little = np.ascontiguousarray(values, dtype=values.dtype.newbyteorder("<"))
-                arrays[key] = little.view(np.uint8).reshape(-1, little.itemsize).T.ravel()
-                encoding[key] = little.dtype.str
+                planes = little.view(np.uint8).reshape(-1, little.itemsize).T
+                low = little.itemsize // 2
+                entries.append((key, planes[low:].ravel(), True))
+                entries.append((key + LOW_SUFFIX, planes[:low].ravel(), False))
+                encoding[key] = {"shuffle": little.dtype.str, "low_planes": low}
             else:
-                arrays[key] = values
-        if encoding:
-            meta["encoding"] = {k: {"shuffle": v} for k, v in encoding.items()}
+                entries.append((key, values, True))
+        meta["encoding"] = encoding
+        head = np.frombuffer(json.dumps(meta).encode(), np.uint8)
         buf = io.BytesIO()
-        np.savez_compressed(
-            buf, **{META_KEY: np.frombuffer(json.dumps(meta).encode(), np.uint8)}, **arrays
-        )
+        with zipfile.ZipFile(buf, "w", allowZip64=True) as zf:
+            for name, array, deflate in [(META_KEY, head, True), *entries]:
+                npy = io.BytesIO()
+                np.lib.format.write_array(npy, np.asanyarray(array), allow_pickle=False)
+                info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED
+                zf.writestr(info, npy.getvalue(), compresslevel=1 if deflate else None)
         return buf.getvalue()
 
     @classmethod
@@ -127,6 +146,8 @@ class Channels:
                     key = f"ch_{i}"
                     values = np.array(npz[key])
                     if key in encoding:
+                        if encoding[key].get("low_planes"):
+                            values = np.concatenate([np.array(npz[key + LOW_SUFFIX]), values])
                         values = cls._unshuffle(values, str(encoding[key]["shuffle"]))
                     out.add(name, values, str(meta["units"][name]))
         except ChannelsFormatError:

@@ -35,8 +35,13 @@ def test_round_trip_is_bit_exact_with_dtypes(compact: bool) -> None:
 
 def test_compact_is_smaller_and_downloads_become_plain_numpy() -> None:
     ch = _channels()
+    smooth = Channels(dt=1.0 / 1024)  # a measured-like response: smooth, with sensor noise
+    t = np.arange(40 * 1024) / 1024
+    noise = np.random.default_rng(5).normal(scale=1e-3, size=t.size)
+    smooth.add("acc_base", (np.sin(2 * np.pi * 1.3 * t) + noise).astype(np.float32), "m/s^2")
+    assert len(smooth.to_npz_bytes(compact=True)) < 0.8 * len(smooth.to_npz_bytes())
     plain, compact = ch.to_npz_bytes(), ch.to_npz_bytes(compact=True)
-    assert len(compact) < len(plain)
+    assert compact == ch.to_npz_bytes(compact=True)  # deterministic bytes (same checksum)
     assert Channels.plain_npz(plain) is plain  # already plain: served as stored
     served = Channels.plain_npz(compact)
     with np.load(io.BytesIO(served), allow_pickle=False) as npz:  # numpy alone reads it
@@ -51,10 +56,16 @@ def test_a_truncated_shuffled_channel_is_a_format_error() -> None:
     ch.add("acc_base", np.linspace(0.0, 1.0, 100), "m/s^2")
     blob = ch.to_npz_bytes(compact=True)
     with np.load(io.BytesIO(blob)) as npz:
-        meta, raw = bytes(npz[META_KEY]), np.array(npz["ch_0"])
+        parts = {k: np.array(npz[k]) for k in npz.files}
+    parts["ch_0_low"] = parts["ch_0_low"][:-3]  # three bytes of the low planes lost
     buf = io.BytesIO()
-    np.savez_compressed(buf, **{META_KEY: np.frombuffer(meta, np.uint8)}, ch_0=raw[:-3])
+    np.savez_compressed(buf, **parts)
     with pytest.raises(ChannelsFormatError, match="whole number"):
+        Channels.from_npz_bytes(buf.getvalue())
+    del parts["ch_0_low"]  # a missing entry
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **parts)
+    with pytest.raises(ChannelsFormatError):
         Channels.from_npz_bytes(buf.getvalue())
     with pytest.raises(ChannelsFormatError):
         Channels.plain_npz(b"not a zip file")

@@ -176,9 +176,11 @@ class HeartbeatThread(threading.Thread):
             self.join(timeout=5.0)
 
     def run(self) -> None:
-        client = self._make_client()
+        client: RthoClient | None = None  # made at the first beat: most simulated tests end first
         try:
             while not self._done.wait(self.interval_s):
+                if client is None:
+                    client = self._make_client()
                 try:
                     reply = client.heartbeat(self.test_id, self._lease_token)
                 except ApiError as exc:
@@ -202,7 +204,8 @@ class HeartbeatThread(threading.Thread):
                     self._server_stop.set()
                     self._stop_test.set()
         finally:
-            client.close()
+            if client is not None:
+                client.close()
 
 
 def _format_params(params: dict[str, Any]) -> str:
@@ -255,6 +258,38 @@ class _ExchangeOnly:
 
     def close(self) -> None:
         self._rig.close()
+
+
+def warm_up_simulated_path(rig_kind: str) -> float:
+    """Compile (or load from numba's cache) the test kernels of a simulated or numerical rig
+    on a 0.5-s zero record with a rig of its own; return the time taken, s.
+
+    Otherwise the agent's first test pays it (≈ 1–2 s of loading compiled code).
+    """
+    from rtho.rths.rigs import make_rig
+
+    started = time.monotonic()
+    cases = {"sim-shake-table": ("two-story",), "sim-actuator-mr": ("five-story-mr",)}
+    params = {"two-story": {"cb": 61.4}, "five-story-mr": {"eta": 0.272, "omega_f": 4.2327}}
+    for case in cases.get(rig_kind, ("two-story", "five-story-mr")):
+        rig = make_rig(rig_kind)
+        try:
+            run_test(
+                TestRequest(
+                    case=case,
+                    mode="numerical" if rig_kind == "numerical" else "rths",
+                    params=params[case],
+                    record=GroundMotion("warm-up", 0.01, np.zeros(50), source="agent warm-up"),
+                    scale=1.0,
+                    rate_hz=1024,
+                    seed=0,
+                    options={"gate": False},
+                ),
+                rig=rig,
+            )
+        finally:
+            rig.close()
+    return time.monotonic() - started
 
 
 def warm_up_hardware_path(rig_kind: str) -> float:
@@ -710,6 +745,12 @@ class Agent:
                 )
             except Exception:
                 self.log.exception("warm-up of the real-time loop failed")
+        elif self._rig_factory is None:
+            try:
+                took = warm_up_simulated_path(self.config.rig_kind)
+                self.log.info("test kernels ready for %s in %.1f s", self.config.rig_kind, took)
+            except Exception:
+                self.log.exception("warm-up of the test kernels failed")
         if self.rig is not None:
             lim = self.rig.limits
             self.log.info(

@@ -176,9 +176,13 @@ class Outbox:
         os.replace(tmp, entry.path / "entry.json")
 
     def acknowledge(self, entry: OutboxEntry) -> None:
-        """The server has it: delete the entry."""
+        """The server has it: delete the entry.
+
+        Not fsynced: if a crash undoes the deletion, the entry is delivered again and the
+        server answers it as a duplicate (same lease token and checksum), so nothing is counted
+        twice and one disk flush per test is saved.
+        """
         shutil.rmtree(entry.path, ignore_errors=True)
-        _fsync_dir(self.root)
 
     def reject(self, entry: OutboxEntry, error: str) -> Path:
         """The server refused it for good: keep it under rejected/ with the reason."""

@@ -54,7 +54,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select, text, update
+from sqlalchemy import bindparam, func, select, text, update
 from sqlalchemy.orm import Session, defer
 
 from rtho.campaign import generation_fits, score_generation, tasks_for_generation
@@ -83,6 +83,31 @@ TRANSITIONS: dict[str, tuple[str, ...]] = {
 ACTIVE = ("running", "pausing", "paused", "stopping")
 
 log = logging.getLogger("rtho.engine")
+
+# Prebuilt Core statements of the per-test hot paths (claim, upload): built once, their compiled
+# form is cached by SQLAlchemy, and no ORM machinery runs for them.
+_TESTS, _STUDIES, _AGENTS = TestJob.__table__, Study.__table__, Agent.__table__
+_AGENT_BEAT = (
+    update(_AGENTS)
+    .where(_AGENTS.c.id == bindparam("aid"))
+    .values(last_heartbeat_at=bindparam("now"))
+    .returning(_AGENTS.c.user_id, _AGENTS.c.rig_kind)
+)
+_AGENT_OWNER = select(_AGENTS.c.user_id).where(_AGENTS.c.id == bindparam("aid"))
+_TEST_STUDY = select(_TESTS.c.study_id).where(_TESTS.c.id == bindparam("tid"))
+_TEST_LEASE = select(_TESTS.c.status, _TESTS.c.lease_token).where(_TESTS.c.id == bindparam("tid"))
+_STUDY_STATE = select(_STUDIES.c.status, _STUDIES.c.generation).where(
+    _STUDIES.c.id == bindparam("sid")
+)
+_UNFINISHED = (
+    select(_TESTS.c.id)
+    .where(
+        _TESTS.c.study_id == bindparam("sid"),
+        _TESTS.c.generation == bindparam("gen"),
+        _TESTS.c.status.not_in((queue.DONE, queue.FAILED)),
+    )
+    .limit(1)
+)
 
 
 class EngineError(Exception):
@@ -200,6 +225,12 @@ class Upload:
     blob: bytes
     metrics: dict[str, Any]
     sha256: str | None = None  # of `blob`, computed by verify_upload
+
+
+def _generation_done(session: Session, study_id: int, generation: int) -> bool:
+    """Whether every test of the study's `generation` is done or failed."""
+    row = session.connection().execute(_UNFINISHED, {"sid": study_id, "gen": generation}).first()
+    return row is None
 
 
 class Engine:
@@ -460,16 +491,7 @@ class Engine:
     @staticmethod
     def _generation_finished(session: Session, study: Study) -> bool:
         """Whether every test of the study's current generation is done or failed."""
-        unfinished = session.execute(
-            select(TestJob.id)
-            .where(
-                TestJob.study_id == study.id,
-                TestJob.generation == study.generation,
-                TestJob.status.not_in((queue.DONE, queue.FAILED)),
-            )
-            .limit(1)
-        ).first()
-        return unfinished is None
+        return _generation_done(session, study.id, study.generation)
 
     def _advance(self, session: Session, study: Study) -> bool:
         """Score and tell the current generation if all its tests are finished."""
@@ -632,7 +654,7 @@ class Engine:
     @staticmethod
     def _study_of(session: Session, test_id: int) -> int:
         """The study id of a test (to take the study lock first), or NotFound."""
-        study_id = session.execute(select(TestJob.study_id).where(TestJob.id == test_id)).scalar()
+        study_id = session.connection().execute(_TEST_STUDY, {"tid": test_id}).scalar()
         if study_id is None:
             raise queue.NotFound(f"test {test_id} not found")
         return int(study_id)
@@ -640,7 +662,7 @@ class Engine:
     @staticmethod
     def _agent_owner(session: Session, agent_id: int) -> int | None:
         """The user id of the token that registered the agent (it may change on re-register)."""
-        return session.execute(select(Agent.user_id).where(Agent.id == agent_id)).scalar()
+        return session.connection().execute(_AGENT_OWNER, {"aid": agent_id}).scalar()
 
     def _job_fields(self, session: Session, study_id: int) -> dict[str, Any]:
         """The fields of a study's jobs that come from its (immutable) spec."""
@@ -691,13 +713,8 @@ class Engine:
                 # refused as stale (409), so the claim need not wait for the WAL flush.
                 session.execute(text("SET LOCAL synchronous_commit TO OFF"))
             # the agent's heartbeat and its owner and rig kind in one statement
-            agent = session.execute(
-                update(Agent)
-                .where(Agent.id == agent_id)
-                .values(last_heartbeat_at=utcnow())
-                .returning(Agent.user_id, Agent.rig_kind),
-                execution_options={"synchronize_session": False},
-            ).first()
+            beat = {"aid": agent_id, "now": utcnow()}
+            agent = session.connection().execute(_AGENT_BEAT, beat).first()
             if agent is None:
                 raise queue.NotFound(f"agent {agent_id} not found; register first")
             owner, rig_kind = agent
@@ -853,9 +870,7 @@ class Engine:
             return
         token = str(upload.meta.get("lease_token") or "")
         with self.db.read_session() as session:
-            row = session.execute(
-                select(TestJob.status, TestJob.lease_token).where(TestJob.id == test_id)
-            ).first()
+            row = session.connection().execute(_TEST_LEASE, {"tid": test_id}).first()
         current = (
             row is not None
             and row.status in (queue.CLAIMED, queue.QUEUED)
@@ -927,16 +942,12 @@ class Engine:
         """Reconcile the study (under its lock) if its generation is complete or it is
         settling (pausing / stopping); a cheap read otherwise. True if it reconciled."""
         with self.db.read_session() as session:
-            study = session.execute(
-                select(Study)
-                .where(Study.id == study_id)
-                .options(defer(Study.spec), defer(Study.optimizer_state))
-            ).scalar_one_or_none()
-            due = study is not None and (
-                study.status in ("pausing", "stopping")
+            row = session.connection().execute(_STUDY_STATE, {"sid": study_id}).first()
+            due = row is not None and (
+                row.status in ("pausing", "stopping")
                 or (
-                    study.status in ("running", "paused")
-                    and self._generation_finished(session, study)
+                    row.status in ("running", "paused")
+                    and _generation_done(session, study_id, row.generation)
                 )
             )
         if due:

@@ -23,6 +23,8 @@ from starlette.concurrency import run_in_threadpool
 from server.db import Database
 from server.models import Event, utcnow
 
+_INSERT_EVENT = insert(Event.__table__)  # prebuilt Core INSERT: on every claim and upload
+
 
 def emit(
     session: Session, kind: str, study_id: int | None = None, payload: dict[str, Any] | None = None
@@ -31,8 +33,9 @@ def emit(
 
     One INSERT statement, not a unit-of-work object: it is on every claim and upload.
     """
-    session.execute(
-        insert(Event).values(time=utcnow(), study_id=study_id, kind=kind, payload=payload or {})
+    session.connection().execute(
+        _INSERT_EVENT,
+        {"time": utcnow(), "study_id": study_id, "kind": kind, "payload": payload or {}},
     )
 
 

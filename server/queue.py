@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import insert, select, update
+from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
 
 from server.models import Agent, Result, Study, TestJob, utcnow
@@ -89,6 +89,51 @@ class Claimed:
     record_index: int
 
 
+def _claim_statement(postgres: bool) -> Any:
+    """The claim as one prebuilt Core UPDATE ... RETURNING (built once: hot path)."""
+    tests, studies = TestJob.__table__, Study.__table__
+    pick = (
+        select(tests.c.id)
+        .join(studies, studies.c.id == tests.c.study_id)
+        .where(
+            tests.c.status == QUEUED,
+            tests.c.rig_kind == bindparam("kind"),
+            studies.c.status == "running",
+        )
+        .order_by(tests.c.id)
+        .limit(1)
+    )
+    if postgres:
+        candidate = pick.with_for_update(skip_locked=True, of=tests).cte("candidate")
+        stmt = update(tests).where(tests.c.id == candidate.c.id)
+    else:
+        stmt = update(tests).where(tests.c.id == pick.scalar_subquery(), tests.c.status == QUEUED)
+    # the job's fields come back with the claim: one statement, no second read of the row
+    return stmt.values(
+        status=CLAIMED,
+        agent_id=bindparam("agent"),
+        lease_token=bindparam("token"),
+        lease_expires_at=bindparam("expires"),
+        claimed_at=bindparam("now"),
+        attempts=tests.c.attempts + 1,
+    ).returning(
+        tests.c.id,
+        tests.c.attempts,
+        tests.c.study_id,
+        tests.c.params,
+        tests.c.record_id,
+        tests.c.scale,
+        tests.c.seed,
+        tests.c.generation,
+        tests.c.candidate_index,
+        tests.c.record_index,
+    )
+
+
+_CLAIM = {False: _claim_statement(False), True: _claim_statement(True)}
+_INSERT_RESULT = insert(Result.__table__)
+
+
 def claim(
     session: Session, agent_id: int, rig_kind: str, lease_seconds: float, postgres: bool
 ) -> Claimed | None:
@@ -99,40 +144,20 @@ def claim(
     now = utcnow()
     token = secrets.token_urlsafe(24)
     expires = now + timedelta(seconds=lease_seconds)
-    pick = (
-        select(TestJob.id)
-        .join(Study, Study.id == TestJob.study_id)
-        .where(TestJob.status == QUEUED, TestJob.rig_kind == rig_kind, Study.status == "running")
-        .order_by(TestJob.id)
-        .limit(1)
+    row = (
+        session.connection()
+        .execute(
+            _CLAIM[postgres],
+            {
+                "kind": rig_kind,
+                "agent": agent_id,
+                "token": token,
+                "expires": expires,
+                "now": now,
+            },
+        )
+        .first()
     )
-    values = {
-        "status": CLAIMED,
-        "agent_id": agent_id,
-        "lease_token": token,
-        "lease_expires_at": expires,
-        "claimed_at": now,
-        "attempts": TestJob.attempts + 1,
-    }
-    if postgres:
-        candidate = pick.with_for_update(skip_locked=True, of=TestJob).cte("candidate")
-        stmt = update(TestJob).where(TestJob.id == candidate.c.id)
-    else:
-        stmt = update(TestJob).where(TestJob.id == pick.scalar_subquery(), TestJob.status == QUEUED)
-    # the job's fields come back with the claim: one statement, no second read of the row
-    stmt = stmt.values(**values).returning(
-        TestJob.id,
-        TestJob.attempts,
-        TestJob.study_id,
-        TestJob.params,
-        TestJob.record_id,
-        TestJob.scale,
-        TestJob.seed,
-        TestJob.generation,
-        TestJob.candidate_index,
-        TestJob.record_index,
-    )
-    row = session.execute(stmt, execution_options={"synchronize_session": False}).first()
     if row is None:
         return None
     return Claimed(
@@ -245,21 +270,22 @@ def accept_result(
     _check_lease(test, token, allow_requeued=True)
     sha = store_blob(blob, digest)
     now = utcnow()
-    session.execute(  # one INSERT (the hot path): no unit-of-work object
-        insert(Result).values(
-            test_id=test.id,
-            lease_token=token,
-            status=str(meta.get("status") or "completed"),
-            reason=meta.get("reason"),
-            metrics=metrics,
-            agent_metrics=dict(meta.get("metrics") or {}),
-            tracking=dict(meta.get("tracking") or {}),
-            timing=dict(meta.get("timing") or {}),
-            safety_events=list(meta.get("safety_events") or []),
-            blob_sha256=sha,
-            bytes=len(blob),
-            created_at=now,
-        )
+    session.connection().execute(  # one prebuilt Core INSERT (hot path): no ORM object
+        _INSERT_RESULT,
+        {
+            "test_id": test.id,
+            "lease_token": token,
+            "status": str(meta.get("status") or "completed"),
+            "reason": meta.get("reason"),
+            "metrics": metrics,
+            "agent_metrics": dict(meta.get("metrics") or {}),
+            "tracking": dict(meta.get("tracking") or {}),
+            "timing": dict(meta.get("timing") or {}),
+            "safety_events": list(meta.get("safety_events") or []),
+            "blob_sha256": sha,
+            "bytes": len(blob),
+            "created_at": now,
+        },
     )
     test.status = DONE
     test.result_sha256 = sha

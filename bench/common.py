@@ -115,17 +115,27 @@ def cpu_seconds(pids: Sequence[int]) -> float:
     return total
 
 
-def postgres_cpu_seconds() -> float:
-    """CPU time (s) of every `postgres` process on this machine (the local cluster)."""
-    pids = []
+def postgres_cpu_seconds() -> dict[int, float]:
+    """CPU time (s) per `postgres` process on this machine (the local cluster), by pid."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[int, float] = {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
             try:
-                if Path(entry, "comm").read_text().strip() == "postgres":
-                    pids.append(int(entry.name))
+                if Path(entry, "comm").read_text().strip() != "postgres":
+                    continue
             except OSError:
                 continue
-    return cpu_seconds(pids)
+            fields = _stat_fields(int(entry.name))
+            if fields is not None:
+                out[int(entry.name)] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_delta(before: dict[int, float], after: dict[int, float]) -> float:
+    """CPU seconds spent between two `postgres_cpu_seconds` snapshots by the processes alive at
+    the second (a backend that exited in between is not counted: an underestimate)."""
+    return sum(t - before.get(pid, 0.0) for pid, t in after.items())
 
 
 def fsync_latency_ms(directory: Path, n: int = 20, size: int = 30_000) -> float:

@@ -38,6 +38,7 @@ from bench.common import (
     PG_BENCH_DB,
     Row,
     ServerProcess,
+    cpu_delta,
     cpu_seconds,
     create_tokens,
     fsync_latency_ms,
@@ -241,7 +242,7 @@ def run_rtho(
                 # CPU per test does not depend on what else the machine runs (wall time does)
                 summary["server_cpu_ms_per_test"] = 1e3 * (cpu1[0] - cpu0[0]) / done
                 if backend == "postgresql":
-                    summary["postgres_cpu_ms_per_test"] = 1e3 * (cpu1[1] - cpu0[1]) / done
+                    summary["postgres_cpu_ms_per_test"] = 1e3 * cpu_delta(cpu0[1], cpu1[1]) / done
                 final = op.get_study(sid)
                 if final["status"] in ("running", "pausing", "paused"):
                     op.stop(sid)  # the next run gets a queue of its own

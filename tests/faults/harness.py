@@ -18,10 +18,7 @@ import json
 import os
 import socket
 import subprocess
-import sys
 import threading
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +26,7 @@ from typing import Any
 import httpx
 import numpy as np
 from sqlalchemy import func, select
-from support.live import free_port
+from support.live import free_port, rtho_cmd, wait_for
 
 from rtho.campaign import CampaignResult, TestTask, run_campaign
 from rtho.ground_motions import GroundMotion, read_record
@@ -43,26 +40,6 @@ RATE_HZ = 512  # our choice: a low loop rate keeps each numerical test short
 RECORD_S = 2.0  # duration of the uploaded test record, s (a paced test lasts this long)
 SCALE = 0.5
 PG_URL = os.environ.get("RTHO_TEST_DATABASE_URL")
-
-
-def wait_for(cond: Callable[[], Any], timeout: float, what: str, every: float = 0.2) -> Any:
-    """Poll `cond` until it returns something truthy; fail naming `what` after `timeout` s."""
-    deadline = time.monotonic() + timeout
-    last_exc: Exception | None = None
-    while time.monotonic() < deadline:
-        try:
-            value = cond()
-            if value:
-                return value
-        except (httpx.HTTPError, OSError) as exc:
-            last_exc = exc
-        time.sleep(every)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what} ({last_exc})")
-
-
-def rtho_cmd(*args: str) -> list[str]:
-    """The `rtho` console script of this interpreter."""
-    return [sys.executable, "-m", "rtho.cli", *args]
 
 
 def record_csv(duration_s: float = RECORD_S) -> bytes:

@@ -42,9 +42,9 @@ from harness import (
     assert_counted_once,
     reference_run,
     study_spec,
-    wait_for,
 )
 from sqlalchemy import create_engine, text
+from support.live import wait_for
 
 from server.client import RthoClient
 

@@ -21,17 +21,17 @@ import contextlib
 import io
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
+from support.live import free_port, rtho_cmd, wait_for
 
 from server.client import RthoClient
 
@@ -41,37 +41,12 @@ LEASE_S = 3.0  # short lease so a killed agent's test comes back quickly
 RECORD_S = 4.0  # duration of the test record, s
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _rtho(*args: str) -> list[str]:
-    return [sys.executable, "-m", "rtho.cli", *args]
-
-
-def wait_for(cond: Callable[[], Any], timeout: float, what: str, every: float = 0.2) -> Any:
-    """Poll `cond` until it returns something truthy; fail naming `what` after `timeout` s."""
-    deadline = time.monotonic() + timeout
-    last_exc: Exception | None = None
-    while time.monotonic() < deadline:
-        try:
-            value = cond()
-            if value:
-                return value
-        except (httpx.HTTPError, OSError) as exc:
-            last_exc = exc
-        time.sleep(every)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what} ({last_exc})")
-
-
 class Server:
     """A `rtho serve` process on a temp SQLite DB (restartable on the same data)."""
 
     def __init__(self, root: Path, lease_s: float = LEASE_S) -> None:
         self.root = root
-        self.port = _free_port()
+        self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = {
             **os.environ,
@@ -106,7 +81,7 @@ class Server:
     def start(self) -> None:
         fh = open(self.log, "ab")  # noqa: SIM115 - kept open for the process's life
         self.proc = subprocess.Popen(
-            _rtho("serve"), env=self.env, stdout=fh, stderr=subprocess.STDOUT
+            rtho_cmd("serve"), env=self.env, stdout=fh, stderr=subprocess.STDOUT
         )
         fh.close()
         wait_for(
@@ -135,7 +110,7 @@ class AgentProc:
         self.name = name
         self.log = server.root / f"agent-{name}.log"
         self.data_dir = server.root / f"agent-{name}"
-        cmd = _rtho(
+        cmd = rtho_cmd(
             "agent",
             "--server",
             server.url,

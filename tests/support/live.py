@@ -1,4 +1,5 @@
-"""A real uvicorn server in a test thread, test settings and one token per role.
+"""A real uvicorn server in a test thread, test settings, one token per role, and the helpers
+of tests that drive real `rtho` processes (`rtho_cmd`, `wait_for`).
 
 Used by the integration and fault suites, so that both run the server the same way.
 """
@@ -6,10 +7,14 @@ Used by the integration and fault suites, so that both run the server the same w
 from __future__ import annotations
 
 import socket
+import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import httpx
 
 from server.auth import create_token
 from server.config import Settings
@@ -23,6 +28,26 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+def rtho_cmd(*args: str) -> list[str]:
+    """The `rtho` console script of this interpreter."""
+    return [sys.executable, "-m", "rtho.cli", *args]
+
+
+def wait_for(cond: Callable[[], Any], timeout: float, what: str, every: float = 0.2) -> Any:
+    """Poll `cond` until it returns something truthy; fail naming `what` after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    last_exc: Exception | None = None
+    while time.monotonic() < deadline:
+        try:
+            value = cond()
+            if value:
+                return value
+        except (httpx.HTTPError, OSError) as exc:
+            last_exc = exc
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what} ({last_exc})")
 
 
 def test_settings(database_url: str, tmp_path: Path) -> Settings:

@@ -101,31 +101,22 @@ TARGET_WITHIN = 19  # of 20 seeds
 #: more than a decade. The same rules for both cases except these two; the other local-phase
 #: values are the optimizer's defaults, written out.
 #: Both cases: the GP noise is capped at 1e-2 of the normalised variance (default).
+_BO_COMMON: dict[str, Any] = {
+    "ei_tolerance": 3e-3,
+    "patience": 1,
+    "x_tolerance": 1e-3,
+    "max_evaluations": 40,
+    "noise_level_max": 1e-2,
+    "local_length": 0.1,
+    "local_min_length": 0.0125,
+    "local_failures": 2,
+    "local_expand": 2.0,
+}
 BO_SETTINGS: dict[str, dict[str, Any]] = {
-    "two-story": {
-        "n_initial": 4,
-        "ei_tolerance": 3e-3,
-        "patience": 1,
-        "x_tolerance": 1e-3,
-        "max_evaluations": 40,
-        "noise_level_max": 1e-2,
-        "local_length": 0.1,
-        "local_min_length": 0.0125,
-        "local_failures": 2,
-        "local_expand": 2.0,
-        "local_ei_tolerance": None,
-    },
+    "two-story": {**_BO_COMMON, "n_initial": 4, "local_ei_tolerance": None},
     "five-story-mr": {
+        **_BO_COMMON,
         "n_initial": 6,
-        "ei_tolerance": 3e-3,
-        "patience": 1,
-        "x_tolerance": 1e-3,
-        "max_evaluations": 40,
-        "noise_level_max": 1e-2,
-        "local_length": 0.1,
-        "local_min_length": 0.0125,
-        "local_failures": 2,
-        "local_expand": 2.0,
         "local_ei_tolerance": 3e-4,
         "log_variables": ["omega_f"],
     },

@@ -26,7 +26,7 @@ from typing import Any
 import httpx
 import numpy as np
 from sqlalchemy import func, select
-from support.live import free_port, rtho_cmd, wait_for
+from support.live import free_port, rtho_cmd, terminate, wait_for
 
 from rtho.campaign import CampaignResult, TestTask, run_campaign
 from rtho.ground_motions import GroundMotion, read_record
@@ -180,13 +180,7 @@ class ServerProc:
 
     def stop(self) -> None:
         """SIGTERM (kill after 15 s)."""
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        terminate(self.proc)
         self.proc = None
 
     def text(self) -> str:

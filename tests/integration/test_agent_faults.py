@@ -31,7 +31,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from support.live import free_port, rtho_cmd, wait_for
+from support.live import free_port, rtho_cmd, terminate, wait_for
 
 from server.client import RthoClient
 
@@ -91,13 +91,7 @@ class Server:
         )
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        terminate(self.proc)
         self.proc = None
 
 

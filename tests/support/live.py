@@ -7,6 +7,7 @@ Used by the integration and fault suites, so that both run the server the same w
 from __future__ import annotations
 
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -33,6 +34,18 @@ def free_port() -> int:
 def rtho_cmd(*args: str) -> list[str]:
     """The `rtho` console script of this interpreter."""
     return [sys.executable, "-m", "rtho.cli", *args]
+
+
+def terminate(proc: subprocess.Popen[bytes] | None, timeout: float = 15.0) -> None:
+    """SIGTERM a child process if it is running; SIGKILL it after `timeout` s."""
+    if proc is None or proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 def wait_for(cond: Callable[[], Any], timeout: float, what: str, every: float = 0.2) -> Any:

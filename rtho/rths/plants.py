@@ -20,35 +20,44 @@ Case 1, "sim-shake-table" (physics reference §5.4, all table numbers [I], ours)
     displacement of the two floors (ours, used only for the drift channels), and the drive force
     Bl·i from the amplifier's current monitor (for the force interlock).
 
-Case 2, "sim-actuator-mr" (physics reference §5.1, RTHS benchmark of Silva et al. 2020)
+Case 2, "sim-actuator-mr" (physics reference §5.1 form, §5.2 numbers, Merritt 1967)
     q̈ + β1 q̇ + β2 q = a1β0 (x_c - x);  ḟ_a = q - a3 f_a - a2 ẋ;  m_e ẍ = f_a - f_MR,
-    with the large-scale MR damper of `rtho.mr_damper` as the specimen. Benchmark nominal values
-    [V]; m_e = 200 kg is OURS (a 250-kN actuator piston and rod, ≈ 120 kg, plus the connection
-    plate and clevis, ≈ 80 kg). Integration (ours): classical RK4 on [q, q̇, f_a, x, ẋ, z] with
-    a base substep h ≤ 1/2048 s (2 per step at 1024 Hz), the driver current advanced exactly with
-    its first-order lag at the start of each substep (`rtho.mr_damper.current_step`; the
+    the RTHS benchmark's state form of a valve-controlled actuator, with the large-scale MR
+    damper of `rtho.mr_damper` as the specimen. The benchmark's own numbers describe a small
+    actuator whose oil column (a2 = 4.23e6 N/m) is 40× softer than the damper's pre-yield branch
+    (αA ≈ 1.65e8 N/m): every current switch pushed the piston back by centimetres and the
+    clipped-optimal switching chattered (J1 6.5 ms, J2 8.7 %, +26 % on peak acceleration). The
+    seed's rig is a 250-kN actuator, so the parameters here are one [C]:
+    - oil column a2 = k_h = 4 β_e A² / V_t (Merritt's hydraulic spring at mid-stroke), with
+      β_e = 689 MPa (Merritt's design value), A = 250 kN / 20.7 MPa and V_t = 1.2 × the swept
+      volume of a ±0.25 m stroke (ours): k_h ≈ 5.5e7 N/m;
+    - the third-order actuator TF identified with the large-scale damper (physics ref §5.2 [V]),
+      1.6e7 / ((s + 151.7)(s² + 250.4 s + 1.061e5)), is Merritt's position servo
+      K_v ω_h² / (s³ + 2ζ_h ω_h s² + ω_h² s + K_v ω_h²): ω_h = 379.6 rad/s and K_v = 111.7 1/s,
+      so m_e = k_h / ω_h² ≈ 385 kg (piston, rod, damper rod, clevises and the oil's share) and
+      the valve's DC gain a1β0 / β2 = k_h K_v;
+    - a 100-Hz, ζ = 0.7 servo-valve (ours) and the benchmark's leakage a3 = 3.3 1/s.
+    Identified from 0-10 Hz noise at 0 A, this plant shows ≈ 8.6 ms of delay (the §5.2 TF:
+    8.9 ms). Integration (ours): classical RK4 on [q, q̇, f_a, x, ẋ, z] with a base substep
+    h ≤ 1/2048 s (2 per step at 1024 Hz), the driver current advanced exactly with its
+    first-order lag at the start of each substep (`rtho.mr_damper.current_step`; the
     current-dependent damper parameters are cached while the current is constant). Step-size
     control: the fastest state-independent linearised modes (servo-valve, oil column and damper
     pre-yield stiffness αA on m_e) stay below |λ| ≈ 900 s⁻¹ (Jacobian eigenvalue scan over
-    0-2.5 A, 0-1 m/s, 0-100 % of z saturation); the Bouc-Wen z mode at saturation has
+    0-2.5 A, 0-1 m/s, 0-100 % of z saturation: 763 s⁻¹); the Bouc-Wen z mode at saturation has
     |λ| ≈ |ẋ - ẏ| √(8βA) (mm/s), up to ≈ 1.1e4 s⁻¹ at 0 A and 1 m/s. Each step halves h (up to
     8 times finer) until |hλ| <= 0.7 for the velocity at the start of the step, well inside
     RK4's stability region (≈ 2.8); at the base substep 1/2048 s the fixed modes sit at
-    |hλ| ≈ 0.44. Check (ours, LA02-standin × 0.2, full record, 1024 Hz): against a 1/32768-s
-    reference, passive runs agree to 3.3e-8 (1/2048 s) and 1.5e-8 (1/4096 s) relative in the
-    isolation drift and at the sensor-noise floor in the force (8.5e-5 of the peak for both);
-    under clipped-optimal control the peak drift agrees within ≈ 0.3 % at every step size, but
-    the peak acceleration, set by switching spikes that depend on round-off, scatters by up to
-    ±10 % between any two step sizes with no trend towards the fine reference (perturbed plant,
-    seed 3: 0.636 / 0.757 / 0.721 / 0.705 m/s² at 1/2048, 1/4096, 1/8192, 1/32768 s; nominal,
-    seed 0: 0.659 / 0.659 / 0.665 / 0.662). A finer step does not remove that sensitivity (it is
-    the clipped-optimal chatter of the README's open item), so the base step is 1/2048 s (it was
-    1/4096 s, at twice the plant cost). Sensors: LVDT and load cell with the
+    |hλ| ≈ 0.37. Check (ours, LA02-standin × 0.2, full record, 1024 Hz) against 1/32768 s:
+    passive runs agree to 1e-5 in drift (`test_actuator_substep_is_converged`); under
+    clipped-optimal control the peak drift agrees within 0.2 % and the peak acceleration, set by
+    the switching transients, within 1.0-2.1 % at 1/2048 s and 0.1-0.6 % at 1/8192 s (three
+    designs; with the benchmark's soft actuator it scattered by ±10 % with no trend). Sensors: LVDT and load cell with the
     benchmark's noise (1.6e-5 m and 2.2 N rms) and 18-bit quantisation; command saturation at
     the stroke (the benchmark's ±3.8 V mapped onto the stroke, ours).
 
-Model uncertainty: `perturb=True` draws the benchmark's 1σ values for case 2 (a3 ± 1.3,
-β1 ± 3.3, β2 ± 3.3e3) and 2 % (ours) on each case-1 table parameter and story stiffness, from the
+Model uncertainty: `perturb=True` draws the benchmark's relative 1σ for case 2 (a3 ± 39 %,
+β1 ± 0.78 %, β2 ± 3.3 %) and 2 % (ours) on each case-1 table parameter and story stiffness, from the
 test seed.
 """
 
@@ -92,15 +101,36 @@ ACC_RANGE = 5.0 * G  # seed study: PCB 393B04 ±5 g
 ADC16 = 2.0**16  # seed study: 16-bit DAQ
 
 # ---------------------------------------------------------------- case 2 actuator
+# A 250-kN servo-hydraulic actuator (seed study) in the benchmark's state form (physics ref
+# §5.1). The benchmark's own numbers describe a small actuator (oil column a2 = 4.23e6 N/m),
+# 40× softer than the damper's pre-yield branch, which made clipped-optimal switching chatter.
+# Here the oil column is Merritt's hydraulic spring of a 250-kN actuator, and the loop gain,
+# hydraulic frequency and moving mass follow from the third-order actuator TF identified with
+# the large-scale MR damper (physics ref §5.2 [V]), which is exactly Merritt's valve-controlled
+# position servo K_v ω_h² / (s³ + 2ζ_h ω_h s² + ω_h² s + K_v ω_h²).
+HYD_BULK_MODULUS_PA = 689e6  # Merritt 1967, Hydraulic Control Systems: design value 1e5 psi
+SUPPLY_PRESSURE_PA = 20.7e6  # 3000 psi, the usual servo-hydraulic supply (ours)
+ACT_AREA_M2 = 250e3 / SUPPLY_PRESSURE_PA  # 250-kN rating at supply pressure [C]
+ACT_HALF_STROKE_M = 0.25  # rigs.DEFAULT_LIMITS["sim-actuator-mr"], ours
+# trapped oil: the swept volume plus 20 % for manifold, hoses and end clearances (ours)
+ACT_TRAPPED_VOLUME_M3 = 1.2 * ACT_AREA_M2 * 2.0 * ACT_HALF_STROKE_M
+OIL_COLUMN_N_M = 4.0 * HYD_BULK_MODULUS_PA * ACT_AREA_M2**2 / ACT_TRAPPED_VOLUME_M3  # ≈ 5.5e7
+_G_ACT_DEN = np.polymul([1.0, 151.7], [1.0, 250.4, 1.061e5])  # physics ref §5.2 [V]
+HYD_OMEGA_RAD_S = math.sqrt(float(_G_ACT_DEN[2]))  # ω_h² = s¹ coefficient: 379.6 rad/s (60 Hz) [C]
+LOOP_GAIN_1_S = float(_G_ACT_DEN[3] / _G_ACT_DEN[2])  # K_v = s⁰ / s¹ coefficient: 111.7 1/s [C]
+VALVE_HZ, VALVE_ZETA = 100.0, 0.7  # servo-valve of a large actuator (ours, [I])
+_VALVE_W2 = (2.0 * math.pi * VALVE_HZ) ** 2
 ACTUATOR_NOMINAL: dict[str, float] = {
-    "a1b0": 2.13e13,  # benchmark (physics ref §5.1 [V])
-    "a2": 4.23e6,
-    "a3": 3.3,
-    "beta1": 425.0,
-    "beta2": 1.0e5,
-    "m_e": 200.0,  # kg, OURS: 250-kN actuator piston + connection plate
+    "a1b0": _VALVE_W2 * OIL_COLUMN_N_M * LOOP_GAIN_1_S,  # unit valve DC gain: k_h K_v (N/(m·s))
+    "a2": OIL_COLUMN_N_M,  # N/m
+    "a3": 3.3,  # 1/s, leakage: the benchmark's (physics ref §5.1 [V])
+    "beta1": 2.0 * VALVE_ZETA * 2.0 * math.pi * VALVE_HZ,
+    "beta2": _VALVE_W2,
+    "m_e": OIL_COLUMN_N_M / HYD_OMEGA_RAD_S**2,  # kg: ω_h² = k_h / m_e, ≈ 385 kg [C]
 }
-ACTUATOR_SIGMA = {"a3": 1.3, "beta1": 3.3, "beta2": 3.3e3}  # benchmark 1σ (physics ref §5.1)
+# model uncertainty: the benchmark's 1σ relative to its nominal values (physics ref §5.1:
+# a3 ± 1.3 of 3.3, β1 ± 3.3 of 425, β2 ± 3.3e3 of 1e5), applied to ours
+ACTUATOR_SIGMA_REL = {"a3": 1.3 / 3.3, "beta1": 3.3 / 425.0, "beta2": 3.3e3 / 1.0e5}
 ACT_NOISE = {"disp": 1.6e-5, "force": 2.2}  # benchmark rms (physics ref §5.1)
 ADC18 = 2.0**18  # benchmark: 18-bit quantisation
 ACT_MEAS_NAMES = ("disp", "force", "current")
@@ -529,8 +559,8 @@ class ActuatorPlant:
         rng = np.random.default_rng([int(seed), 2])
         p = dict(ACTUATOR_NOMINAL)
         if perturb:
-            for name, sig in ACTUATOR_SIGMA.items():
-                p[name] = p[name] + sig * rng.standard_normal()
+            for name, rel in ACTUATOR_SIGMA_REL.items():
+                p[name] = p[name] * (1.0 + rel * rng.standard_normal())
             p["a3"] = max(p["a3"], 0.1)
         vec = np.array([p[n] for n in ("a1b0", "a2", "a3", "beta1", "beta2", "m_e")])
         vec = np.append(vec, 1.0 / p["m_e"])  # p[6] = 1/m_e for the derivative kernel

@@ -51,7 +51,8 @@ def test_rths_passive_matches_numerical(record: GroundMotion) -> None:
     assert rths.metrics["peak_drift"] == pytest.approx(num.metrics["peak_drift"], rel=0.03)
     assert rths.tracking["J1_ms"] < 1.0
     off = _run(record, "rths", control="passive-off", compensation=False, gate=False)
-    assert off.tracking["J1_ms"] > 10.0  # uncompensated servo-hydraulic lag ≈ 20 ms
+    # uncompensated: the lag of the large-actuator TF (physics ref §5.2: ≈ 8.9 ms below 5 Hz)
+    assert 7.0 < off.tracking["J1_ms"] < 11.0
     assert off.tracking["J2_pct"] > 2.0 * rths.tracking["J2_pct"]
 
 
@@ -64,6 +65,25 @@ def test_rths_semi_active_runs_within_limits(record: GroundMotion) -> None:
     assert res.metrics["peak_drift"] == pytest.approx(num.metrics["peak_drift"], rel=0.10)
     assert np.max(np.abs(res.channels["command"])) <= rig.limits.stroke_m
     assert rig.max_abs_rate <= rig.limits.velocity_m_s * (1.0 + 1e-9)
+
+
+def test_rths_clipped_optimal_agrees_with_numerical(record: GroundMotion) -> None:
+    """Semi-active control through the compensated 250-kN actuator tracks the numerical model.
+
+    The oil column of a 250-kN actuator (≈ 5.5e7 N/m) against the damper's stiff pre-yield
+    branch leaves a small stick-slip at high current, so the agreement is a few percent, not the
+    passive case's fraction of a percent. With the benchmark's small actuator (4.2e6 N/m) the
+    switching chattered: J1 6.5 ms, J2 8.7 % and +26 % on peak acceleration.
+    """
+    num = _run(record, "numerical")
+    rths = _run(record, "rths")
+    assert rths.status == "completed", rths.reason
+    assert rths.metrics["peak_abs_acc"] == pytest.approx(num.metrics["peak_abs_acc"], rel=0.05)
+    assert rths.metrics["peak_drift"] == pytest.approx(num.metrics["peak_drift"], rel=0.06)
+    assert rths.tracking["J1_ms"] < 1.0
+    assert rths.tracking["J2_pct"] < 2.5
+    off = _run(record, "rths", compensation=False, gate=False)
+    assert off.tracking["J1_ms"] > 5.0 * max(rths.tracking["J1_ms"], 0.5)
 
 
 def test_perturbed_plant_is_seeded(record: GroundMotion) -> None:

@@ -100,13 +100,19 @@ def test_gate_without_identification_refuses() -> None:
     assert not decision.ok and "identification" in decision.reason
 
 
-def test_case2_gate_needs_compensation() -> None:
-    rig = make_rig("sim-actuator-mr")
-    ident = identify(rig, 1024, 30.0, seed=0)
+def test_case2_gate_tracks_the_link_delay() -> None:
+    """The 250-kN actuator's ≈ 9 ms lag is within margin; a 20-ms slower link is refused."""
     params = {"eta": 0.272, "omega_f": 4.2327}
-    assert check_stability("five-story-mr", params, ident, 1024, compensation=True).ok
+    ident = identify(make_rig("sim-actuator-mr"), 1024, 30.0, seed=0)
+    on = check_stability("five-story-mr", params, ident, 1024, compensation=True)
     off = check_stability("five-story-mr", params, ident, 1024, compensation=False)
-    assert not off.ok and off.details["critical_delay_ms"] < 2 * off.details["expected_delay_ms"]
+    assert on.ok and off.ok
+    assert 7.0 < off.details["expected_delay_ms"] < 12.0  # physics ref §5.2: ≈ 8.9 ms
+    assert on.margin > 5.0 * off.margin  # compensation removes most of the lag
+    slow = identify(make_rig("sim-actuator-mr", transport_delay_s=0.020), 1024, 30.0, seed=0)
+    refused = check_stability("five-story-mr", params, slow, 1024, compensation=False)
+    assert not refused.ok
+    assert refused.details["critical_delay_ms"] < 2 * refused.details["expected_delay_ms"]
 
 
 def test_fast_critical_delay_matches_the_reference_sweep() -> None:

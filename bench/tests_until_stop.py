@@ -30,7 +30,7 @@ own measurements, so in rths mode by simulated RTHS) is re-scored on the numeric
 spec's record and scale; it counts when it is feasible there and its numerical peak acceleration
 is at most 1 % above the optimum of the numerical dense grid. So in rths mode the figure shows
 whether testing on the rig leads to the model's optimum, and the RTHS-vs-numerical error of the
-plant (case 2 under clipped-optimal control: about +24 %) enters only through the design the
+plant (case 2 under clipped-optimal control: −5 … +12 % over the design space) enters only through the design the
 study picked; the study's own measured objective is kept as `measured_objective`. Seeded BO
 starts at the numerical grid optimum (the OPT-SIM answer).
 
@@ -249,6 +249,7 @@ class Evaluator:
 
 _EVALUATORS: dict[tuple[str, str], Evaluator] = {}
 _OPTIMA: dict[str, dict[str, Any]] = {}
+_RTHS_OPTIMA: dict[str, dict[str, Any]] = {}  # rths mode: the dense grid of the measured objective
 
 
 def _evaluator(case: str, mode: str) -> Evaluator:
@@ -263,6 +264,15 @@ def numerical_check(case: str, params: dict[str, float]) -> Evaluation:
     assert spec.records is not None and spec.constraint is not None
     ref = spec.records[0]
     m = _evaluator(case, "numerical")(TestTask(0, 0, 0, params, ref.id, float(ref.scale), 0))
+    return score_candidate(dict(params), [m], spec.constraint.limit_m)
+
+
+def rths_check(case: str, params: dict[str, float]) -> Evaluation:
+    """A design scored by one simulated RTHS test at seed 0: the "same objective" figure."""
+    spec = base_spec(case, "rths")
+    assert spec.records is not None and spec.constraint is not None
+    ref = spec.records[0]
+    m = _evaluator(case, "rths")(TestTask(0, 0, 0, params, ref.id, float(ref.scale), 0))
     return score_candidate(dict(params), [m], spec.constraint.limit_m)
 
 
@@ -487,7 +497,24 @@ def run_one(args: tuple[str, str, str, int]) -> dict[str, Any]:
         "within": bool(
             best is not None and best.feasible and error is not None and error <= WITHIN
         ),
+        **_same_objective(case, measured),
         "wall_s": round(time.perf_counter() - started, 3),
+    }
+
+
+def _same_objective(case: str, measured: Evaluation | None) -> dict[str, Any]:
+    """rths mode: the answer re-tested by RTHS (seed 0) against the RTHS dense-grid optimum."""
+    optimum = _RTHS_OPTIMA.get(case)
+    if optimum is None or measured is None:
+        return {}
+    again = rths_check(case, measured.params)
+    f_star = float(optimum["best_objective"])
+    error = (again.objective - f_star) / abs(f_star)
+    return {
+        "rths_objective": again.objective,
+        "rths_feasible": again.feasible,
+        "error_rths": error,
+        "within_rths": bool(again.feasible and error <= WITHIN),
     }
 
 
@@ -510,6 +537,11 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "tests_max": tests[-1] if tests else None,
         "within_1pct": sum(r["within"] for r in runs),
         "within_1pct_best_known": sum(bool(r.get("within_best_known")) for r in runs),
+        "within_1pct_rths": (
+            sum(bool(r.get("within_rths")) for r in runs)
+            if any("within_rths" in r for r in runs)
+            else None
+        ),
         "error_median_pct": 100 * statistics.median(errors) if errors else None,
         # the study's own measurement of its answer against that answer's numerical score
         # (0 in numerical mode; the plant's RTHS-vs-numerical difference in rths mode)
@@ -523,35 +555,43 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], mode: str) -> str:
-    """The figure that matters, as a markdown table."""
+    """The figure that matters, as a markdown table.
+
+    "within 1 % of grid opt." re-scores each answer on the numerical model against the numerical
+    dense grid; in rths mode "of RTHS grid opt." re-tests it by simulated RTHS against the dense
+    grid of the simulated RTHS objective (the objective the study measured). The target verdict
+    is given against each.
+    """
+    rths = mode == "rths"
     lines = [
         f"Mode: {mode}. Tests until the method's own stop rule (median, [min, IQR, max]); "
         "within 1 % of the dense-grid optimum.",
         "",
         "| case | method | median tests | min | IQR | max | within 1 % of grid opt. "
-        "| within 1 % of best known | max error % | target |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        + ("| of RTHS grid opt. " if rths else "")
+        + "| within 1 % of best known | max error % | target |",
+        "|---|---|---|---|---|---|---|" + ("---|" if rths else "") + "---|---|---|",
     ]
+
+    def verdict(s: dict[str, Any], within: int | None, target: int) -> str:
+        ok = within is not None and within >= math.ceil(TARGET_WITHIN * s["n_seeds"] / 20)
+        return "met" if s["tests_median"] <= target and ok else "MISSED"
+
     for case, per_method in summary.items():
         for method, s in per_method.items():
             target = TARGETS.get(case, {}).get(method)
-            tgt = (
-                ""
-                if target is None
-                else (
-                    f"≤ {target} tests, ≥ {TARGET_WITHIN}/20: "
-                    + (
-                        "met"
-                        if s["tests_median"] <= target
-                        and s["within_1pct"] >= math.ceil(TARGET_WITHIN * s["n_seeds"] / 20)
-                        else "MISSED"
-                    )
+            tgt = ""
+            if target is not None:
+                tgt = f"≤ {target} tests, ≥ {TARGET_WITHIN}/20: " + verdict(
+                    s, s["within_1pct"], target
                 )
-            )
+                if rths:
+                    tgt += " (RTHS grid: " + verdict(s, s.get("within_1pct_rths"), target) + ")"
+            rths_cell = f"{s.get('within_1pct_rths')}/{s['n_seeds']} | " if rths else ""
             lines.append(
                 f"| {case} | {method} | {s['tests_median']:g} | {s['tests_min']} | "
                 f"{s['tests_q1']:g}–{s['tests_q3']:g} | {s['tests_max']} | "
-                f"{s['within_1pct']}/{s['n_seeds']} | "
+                f"{s['within_1pct']}/{s['n_seeds']} | {rths_cell}"
                 f"{s.get('within_1pct_best_known', '—')}/{s['n_seeds']} | "
                 f"{s['error_max_pct']:.2f} | {tgt} |"
             )
@@ -612,6 +652,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             # the optimum is always the numerical model's (OPT-SIM) dense grid
             optima[case] = reference_optimum(case, "numerical", pool, args.refresh_reference)
     _OPTIMA.update(optima)
+    rths_optima: dict[str, Any] = {}
+    if mode == "rths":
+        with ctx.Pool(args.workers) as pool:
+            for case in cases:
+                # the same objective as the studies': the dense grid tested by simulated RTHS
+                rths_optima[case] = reference_optimum(case, "rths", pool, args.refresh_reference)
+        _RTHS_OPTIMA.update(rths_optima)
     t_ref = time.perf_counter() - started
     if args.reference_only:
         for case, opt in optima.items():
@@ -679,6 +726,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "optimum": {
             c: {k: v for k, v in optima[c].items() if k not in ("metrics", "designs")}
             for c in cases
+        },
+        "rths_optimum": {
+            c: {k: v for k, v in o.items() if k not in ("metrics", "designs")}
+            for c, o in rths_optima.items()
         },
         "summary": summary,
         "runs": runs,

@@ -159,6 +159,11 @@ def _export(channels: Any, path: Path) -> None:
     show_default=True,
     help="Run against the wall clock (as on hardware) or as fast as possible.",
 )
+@click.option(
+    "--reference",
+    is_flag=True,
+    help="RTHS only: also run the numerical model and report J4-J9 against it.",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option(
     "--export",
@@ -175,18 +180,22 @@ def simulate(
     seed: int,
     compensation: bool,
     paced: bool,
+    reference: bool,
     as_json: bool,
     export: Path | None,
 ) -> None:
     """Run one design under one ground-motion record and report its peak responses.
 
     Prints peak absolute acceleration (m/s²), peak isolation drift (m) and per-floor peaks; in
-    RTHS mode also the tracking criteria (J1 delay in ms, J2/J3 in %) and loop timing.
+    RTHS mode also the tracking criteria (J1 delay in ms, J2/J3 in %; with --reference J4-J9 in %
+    against the numerical model) and loop timing.
     """
     from rtho.rths.loop import TestRequest, run_test
 
     if not (math.isfinite(scale) and scale > 0):
         raise click.BadParameter("scale must be a finite number > 0", param_hint="--scale")
+    if reference and mode != "rths":
+        raise click.BadParameter("--reference needs --mode rths", param_hint="--reference")
     params = _parse_sets(case, sets)
     gm = _load_record(record)
     request = TestRequest(
@@ -198,7 +207,7 @@ def simulate(
         rate_hz=rate_hz,
         seed=seed,
         paced=paced,
-        options={"compensation": compensation},
+        options={"compensation": compensation, "reference": reference},
     )
     result = run_test(request)
     summary = _result_json(

@@ -61,7 +61,7 @@ from rtho.rths.plants import actuator_exchange, ideal_mr_exchange, table_exchang
 from rtho.rths.rig import Rig, RigSetup
 from rtho.rths.rigs import NumericalRig, SimActuatorMR, SimShakeTable, delay_line, make_rig
 from rtho.rths.stability import CODE_REASONS, check_stability, divergence_code
-from rtho.rths.tracking import timing_stats, tracking_criteria
+from rtho.rths.tracking import response_criteria, timing_stats, tracking_criteria
 from rtho.spec import CASES, required_rig_kind
 from rtho.structures import (
     TWO_STORY_BASE_MASS_KG,
@@ -85,7 +85,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "force_feedforward": False,  # ours: add κ·f_desired (identified force compliance), case 2
     "identification_duration_s": 30.0,  # ours
     "identification_seed": 0,  # ours: the rig is identified once per process, like a lab does
-    "reference": False,  # also run the numerical model and report J4/J5
+    "reference": False,  # also run the numerical model and report J4-J9
     "control": "clipped-optimal",  # case 2: "clipped-optimal" | "passive-off" | "passive-on"
 }
 # Online divergence limits (ours): tracking error and numerical drift, per case.
@@ -1064,7 +1064,7 @@ def _order(rig: Rig, expected: tuple[str, ...]) -> list[int]:
 def _reference_criteria(
     case: str, ch: Channels, ref: Channels, dt: float, request: TestRequest, ag: np.ndarray
 ) -> dict[str, float]:
-    """J4/J5 of the measured interface displacement against the numerical reference."""
+    """J4/J5 of the measured interface displacement, J6-J9 of floors 1-2, against the reference."""
     n = min(ch.n_samples, ref.n_samples)
     if case == "two-story":
         _, xg = ground_kinematics(ag, dt)
@@ -1072,4 +1072,8 @@ def _reference_criteria(
     else:
         ref_if = ref["disp_base"][:n]
     crit = tracking_criteria(ch["target_disp"][:n], ch["measured_disp"][:n], dt, ref_if)
-    return {"J4_pct": crit["J4_pct"], "J5_pct": crit["J5_pct"]}
+    floors = ("disp_floor1", "disp_floor2")  # same frame in both runs (relative to the ground)
+    resp = response_criteria(
+        (ch[floors[0]][:n], ch[floors[1]][:n]), (ref[floors[0]][:n], ref[floors[1]][:n])
+    )
+    return {"J4_pct": crit["J4_pct"], "J5_pct": crit["J5_pct"], **resp}

@@ -1,11 +1,14 @@
-"""RTHS benchmark evaluation criteria (J1-J5) and loop timing statistics.
+"""RTHS benchmark evaluation criteria (J1-J9) and loop timing statistics.
 
 Definitions follow the virtual RTHS benchmark's `F4_evaluation.m` (rths_anchors §3): J1 is the
 tracking delay in ms from the maximum of the cross-correlation of measured x and target x_t over
 lags 0-49 samples (covariance over one fixed target window, ours), refined to a fraction of a sample by parabolic interpolation (ours) so it
 resolves delays below one sample; J2 = RMS(x - x_t)/RMS(x_t) %, J3 = max|x - x_t|/max|x_t| %;
 J4/J5 the RMS / peak error of the interface displacement against a reference (fully numerical)
-run. RMS here is the root mean square (the benchmark's std differs only by the mean).
+run; J6/J8 and J7/J9 the RMS / peak errors of the next two floors' displacements against the
+same reference (the benchmark's 2nd and 3rd floor above its interface floor; here floor 1 and
+floor 2 above the isolation layer, in both cases). RMS here is the root mean square (the
+benchmark's std differs only by the mean).
 """
 
 from __future__ import annotations
@@ -87,13 +90,30 @@ def tracking_criteria(
         "J3_pct": 100.0 * float(np.max(np.abs(e))) / peak_t if peak_t > 0 else math.nan,
     }
     if reference is not None:
-        ref = np.asarray(reference, dtype=np.float64)
-        n = min(ref.size, xm.size)
-        er = xm[:n] - ref[:n]
-        out["J4_pct"] = 100.0 * _rms(er) / _rms(ref[:n]) if _rms(ref[:n]) > 0 else math.nan
-        pr = float(np.max(np.abs(ref[:n]))) if n else math.nan
-        out["J5_pct"] = 100.0 * float(np.max(np.abs(er))) / pr if pr > 0 else math.nan
+        out["J4_pct"], out["J5_pct"] = _errors(xm, reference)
     return {k: float(v) for k, v in out.items()}
+
+
+def _errors(measured: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
+    """Normalised RMS and peak error (%) of measured against reference, over their overlap."""
+    xm = np.asarray(measured, dtype=np.float64)
+    ref = np.asarray(reference, dtype=np.float64)
+    n = min(ref.size, xm.size)
+    er = xm[:n] - ref[:n]
+    rr = _rms(ref[:n])
+    pr = float(np.max(np.abs(ref[:n]))) if n else math.nan
+    rms = 100.0 * _rms(er) / rr if rr > 0 else math.nan
+    peak = 100.0 * float(np.max(np.abs(er))) / pr if pr > 0 else math.nan
+    return rms, peak
+
+
+def response_criteria(
+    measured: tuple[np.ndarray, np.ndarray], reference: tuple[np.ndarray, np.ndarray]
+) -> dict[str, float]:
+    """J6/J7 (RMS) and J8/J9 (peak) errors (%) of two floors' responses against a reference."""
+    j6, j8 = _errors(measured[0], reference[0])
+    j7, j9 = _errors(measured[1], reference[1])
+    return {"J6_pct": j6, "J7_pct": j7, "J8_pct": j8, "J9_pct": j9}
 
 
 def timing_stats(

@@ -1,7 +1,9 @@
-"""The `rtho` console script: version, and --help text for every subcommand."""
+"""The `rtho` console script: version, --help of every subcommand, and `simulate`."""
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
 import pytest
@@ -57,3 +59,23 @@ def test_token_create_list_revoke(tmp_path: Path) -> None:
     assert missing.exit_code != 0 and "no token with id 42" in missing.output
     bad = runner.invoke(main, ["token", "revoke", "--id", "0", "--database-url", url])
     assert bad.exit_code == 2 and "--id" in bad.output
+
+
+def test_simulate_rths_reference_reports_j1_to_j9() -> None:
+    args = ["simulate", "--case", "two-story", "--record", "LA02-standin", "--scale", "0.1"]
+    args += ["--set", "cb=61.4", "--mode", "rths", "--reference", "--json"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.output)
+    assert out["peak_abs_acc"] > 0.0 and out["peak_drift"] > 0.0
+    for j in ("J1_ms", "J2_pct", "J3_pct", "J4_pct", "J5_pct", "J6_pct", "J9_pct"):
+        assert math.isfinite(out["tracking"][j]), j
+    assert abs(out["tracking"]["peak_abs_acc_diff_pct"]) < 5.0  # the seed saw 1.4-5.1 %
+
+
+def test_simulate_reference_needs_rths_mode() -> None:
+    args = ["simulate", "--case", "two-story", "--record", "LA02-standin", "--set", "cb=61.4"]
+    args.append("--reference")
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 2
+    assert "--reference" in result.output and "--mode rths" in result.output

@@ -1,4 +1,4 @@
-"""RTHS benchmark criteria J1-J5 and timing statistics."""
+"""RTHS benchmark criteria J1-J9 and timing statistics."""
 
 from __future__ import annotations
 
@@ -41,6 +41,35 @@ def test_j2_j3_j4_j5() -> None:
     assert crit["J3_pct"] == pytest.approx(10.0, rel=1e-9)
     assert crit["J4_pct"] == pytest.approx(10.0, rel=1e-9)
     assert crit["J5_pct"] == pytest.approx(10.0, rel=1e-9)
+
+
+def test_j6_to_j9_of_two_floors() -> None:
+    from rtho.rths.tracking import response_criteria
+
+    x = _signal()
+    y = 0.5 * x
+    spike = y.copy()
+    spike[1000] += 0.2 * np.max(np.abs(y))  # one peak error of 20 % on the second floor
+    crit = response_criteria((1.05 * x, spike), (x, y))
+    assert crit["J6_pct"] == pytest.approx(5.0, rel=1e-9)
+    assert crit["J8_pct"] == pytest.approx(5.0, rel=1e-9)
+    assert crit["J9_pct"] == pytest.approx(20.0, rel=1e-9)
+    assert 0.0 < crit["J7_pct"] < 1.0  # one sample in 20000 barely moves the RMS error
+
+
+def test_reference_run_reports_j4_to_j9() -> None:
+    from rtho.catalog import load_record
+    from rtho.ground_motions import GroundMotion
+    from rtho.rths.loop import TestRequest, run_test
+
+    gm = load_record("LA02-standin")
+    rec = GroundMotion("short", gm.dt, gm.acc[:1000])
+    res = run_test(
+        TestRequest("two-story", "rths", {"cb": 61.4}, rec, 0.1, options={"reference": True})
+    )
+    assert res.status == "completed", res.reason
+    for j in ("J4_pct", "J5_pct", "J6_pct", "J7_pct", "J8_pct", "J9_pct"):
+        assert 0.0 < res.tracking[j] < 10.0, (j, res.tracking[j])
 
 
 def test_timing_stats() -> None:

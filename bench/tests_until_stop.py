@@ -119,6 +119,7 @@ BO_SETTINGS: dict[str, dict[str, Any]] = {
         "n_initial": 6,
         "local_ei_tolerance": 3e-4,
         "log_variables": ["omega_f"],
+        "composite": True,
     },
 }
 #: seeded BO (overrides on top of BO_SETTINGS; initial_points is added per run): the OPT-SIM
@@ -185,6 +186,11 @@ def base_spec(
     )
 
 
+#: the metrics a study is scored on: the objective, the constraint and the per-DOF peaks (the
+#: components of the objective that the composite BO models)
+KEPT_METRICS = ("peak_abs_acc", "peak_drift", "peak_abs_acc_per_dof")
+
+
 class Evaluator:
     """`evaluate(TestTask) -> metrics` for a case and mode, with record and numerical caches."""
 
@@ -223,7 +229,7 @@ class Evaluator:
                 self.processed[pkey] = process(self._record(task.record_id), task.scale, RATE_HZ)
             ch = simulate_linear_case(two_story(task.params["cb"]), self.processed[pkey], RATE_HZ)
             m = test_metrics(ch)
-            return {"peak_abs_acc": m["peak_abs_acc"], "peak_drift": m["peak_drift"]}
+            return {k: m[k] for k in KEPT_METRICS}
         from rtho.rths.loop import TestRequest, run_test
 
         # the same request as `rtho simulate` / `rtho optimize` (rtho.commands._evaluator)
@@ -242,7 +248,7 @@ class Evaluator:
         m = result.metrics or {}
         if result.status != "completed":
             return {"peak_abs_acc": math.nan, "peak_drift": math.nan, "status": result.status}
-        return {"peak_abs_acc": float(m["peak_abs_acc"]), "peak_drift": float(m["peak_drift"])}
+        return {k: m[k] for k in KEPT_METRICS}
 
 
 # --- per-process state (set before the worker pool forks) ---------------------------------------
@@ -338,6 +344,21 @@ def _grid_chunk(args: tuple[str, str, list[dict[str, float]], int]) -> list[dict
     return out
 
 
+def _stored_metrics(m: dict[str, Any]) -> dict[str, Any]:
+    """JSON form of a grid test's kept metrics (non-finite values as None)."""
+
+    def num(v: Any) -> float | None:
+        return None if not math.isfinite(float(v)) else float(v)
+
+    out: dict[str, Any] = {}
+    for k in KEPT_METRICS:
+        if k not in m:
+            continue
+        v = m[k]
+        out[k] = {d: num(x) for d, x in v.items()} if isinstance(v, dict) else num(v)
+    return out
+
+
 def fingerprint(case: str, mode: str) -> str:
     """Hash of the study, the grid and the model sources: the reference is valid while it holds."""
     spec = base_spec(case, mode)
@@ -379,6 +400,8 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
         # refill the numerical cache so that repeats of grid designs are not re-simulated
         if mode == "numerical":
             for params, metrics in zip(entry["designs"], entry["metrics"], strict=True):
+                if set(metrics) != set(KEPT_METRICS):
+                    continue  # stored by an older bench: re-simulate instead
                 task = TestTask(0, 0, 0, params, ref_rec.id, float(ref_rec.scale), 0)
                 ev.cache[ev._key(task)] = {
                     k: (math.nan if v is None else v) for k, v in metrics.items()
@@ -434,14 +457,7 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
         "feasible": best.feasible,
         "wall_s": round(time.perf_counter() - started, 2),
         "designs": all_designs,
-        "metrics": [
-            {
-                k: (None if not math.isfinite(float(v)) else float(v))
-                for k, v in m.items()
-                if k in ("peak_abs_acc", "peak_drift")
-            }
-            for m in all_metrics
-        ],
+        "metrics": [_stored_metrics(m) for m in all_metrics],
     }
     store = {fp: entry}
     RESULTS.mkdir(parents=True, exist_ok=True)

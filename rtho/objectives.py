@@ -10,7 +10,9 @@ run, a simulated RTHS run and a hardware run:
 
 `score_candidate`: objective = max over records of `peak_abs_acc` (seed Eq. 4/6); feasible iff
 every record's `peak_drift` <= the limit; violation = Σ_records max(0, peak_drift / limit - 1).
-A non-finite metric (a diverged or corrupted test) makes the candidate infeasible with
+The evaluation also carries its `components`: every record's per-DOF peak accelerations, whose max
+is the objective (a composite optimizer models them one by one). A non-finite metric (a diverged
+or corrupted test) makes the candidate infeasible with
 `INVALID_VIOLATION` per bad record and objective `INVALID_OBJECTIVE` (finite sentinels, so the
 evaluation stays JSON-serialisable; our choice).
 """
@@ -127,8 +129,32 @@ def score_candidate(
             params=dict(params), objective=INVALID_OBJECTIVE, feasible=False, violation=violation
         )
     return Evaluation(
-        params=dict(params), objective=objective, feasible=violation == 0.0, violation=violation
+        params=dict(params),
+        objective=objective,
+        feasible=violation == 0.0,
+        violation=violation,
+        components=_components(per_record_metrics, objective),
     )
+
+
+def _components(per_record_metrics: list[dict[str, Any]], objective: float) -> tuple[float, ...]:
+    """Every record's per-DOF peak accelerations (DOFs in name order), whose max is the objective.
+
+    Empty when a record lacks them or they do not reproduce the objective (then a composite
+    model has nothing consistent to fit).
+    """
+    out: list[float] = []
+    for metrics in per_record_metrics:
+        per_dof = metrics.get("peak_abs_acc_per_dof")
+        if not isinstance(per_dof, dict) or not per_dof:
+            return ()
+        values = [per_dof[k] for k in sorted(per_dof)]
+        if not all(_finite(v) for v in values):
+            return ()
+        out.extend(float(v) for v in values)
+    if not math.isclose(max(out), objective, rel_tol=1e-9, abs_tol=1e-12):
+        return ()
+    return tuple(out)
 
 
 def channels_from_response(

@@ -16,15 +16,23 @@ from typing import Any
 
 @dataclass(frozen=True)
 class Evaluation:
-    """Outcome of one candidate: objective (lower is better), feasibility and total violation."""
+    """Outcome of one candidate: objective (lower is better), feasibility and total violation.
+
+    `components`, when the scorer knows them, are the values whose maximum is the objective (the
+    peak acceleration of every DOF under every record, `rtho.objectives.score_candidate`); a
+    composite model (`rtho.optimizers.bo`, setting `composite`) fits them one by one.
+    """
 
     params: dict[str, float]
     objective: float
     feasible: bool
     violation: float = 0.0
+    components: tuple[float, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        out = asdict(self)
+        out["components"] = list(self.components)
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Evaluation:
@@ -33,6 +41,7 @@ class Evaluation:
             objective=float(data["objective"]),
             feasible=bool(data["feasible"]),
             violation=float(data.get("violation", 0.0)),
+            components=tuple(float(v) for v in data.get("components") or ()),
         )
 
 

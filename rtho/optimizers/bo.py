@@ -30,6 +30,17 @@ known it is P(feasible | x) alone. It is maximised over `n_candidates` uniform r
 `batch_size` > 1 is built by the kriging believer (Ginsbourger et al. 2010): each chosen point is
 added with its predicted mean before the next is chosen, the hyperparameters kept.
 
+Composite objectives (`composite`, default False): the peak acceleration is the maximum of the
+per-DOF (and per-record) peaks, each a smooth function of the design, while their maximum has a
+kink where two of them cross, and for case 2 the optimum sits on such a crossing (floor 2's peak
+falls and floor 5's rises with ω_f). One GP cannot fit a V-shaped valley with few tests; one GP
+per component can. With `composite` and an Evaluation's `components` (the same number on every
+observation) each component gets its own GP and the acquisition is the expected improvement of
+their maximum, estimated by Monte Carlo over `composite_samples` fixed standard normal draws
+(independent components; Astudillo and Frazier 2019, "Bayesian optimization of composite
+functions"). The plain objective GP is still fitted (for the kriging believer's bookkeeping and
+when components are missing, which falls back to plain EI).
+
 The initial design is a seeded Latin hypercube (scipy.stats.qmc) of `n_initial` points (default
 2d + 2: 4 for one variable, 6 for two; ours), asked as one batch; `initial_points` replace its
 first points (a model-informed start, e.g. from an OPT-SIM optimum).
@@ -122,6 +133,8 @@ class BOSettings(BaseModel):
     local_expand: float = Field(default=2.0, ge=1.0, le=4.0)
     local_ei_tolerance: float | None = Field(default=None, ge=0.0)
     log_variables: list[str] = Field(default_factory=list)
+    composite: bool = False
+    composite_samples: int = Field(default=128, ge=8, le=4096)
 
 
 def make_kernel(dim: int, noise_level_max: float = 1e-2) -> Kernel:
@@ -165,6 +178,18 @@ def expected_improvement(mu: np.ndarray, sigma: np.ndarray, best: float) -> np.n
     sigma = np.maximum(sigma, 1e-12)
     z = (best - mu) / sigma
     return (best - mu) * norm.cdf(z) + sigma * norm.pdf(z)
+
+
+def composite_expected_improvement(
+    mu: np.ndarray, sd: np.ndarray, best: float, eps: np.ndarray
+) -> np.ndarray:
+    """Monte Carlo EI of max_j f_j below `best`, f_j ~ N(mu[:, j], sd[:, j]) independent.
+
+    mu, sd: (points, components); eps: (samples, components) fixed standard normal draws, so the
+    estimate is a smooth-enough deterministic function of the point for L-BFGS-B.
+    """
+    f = (mu[:, None, :] + sd[:, None, :] * eps[None, :, :]).max(axis=2)
+    return np.maximum(best - f, 0.0).mean(axis=1)
 
 
 class BayesianOptimizer(Optimizer):
@@ -366,6 +391,11 @@ class BayesianOptimizer(Optimizer):
             return pts.tolist(), math.inf, None
         x_f, y_f = x[finite], obj[finite]
         gp_f = fit_gp(x_f, y_f, self._gp_seed(0), self.cfg.noise_level_max)
+        gps_c = self._component_gps(x_f, [ev for ev, k in zip(evals, finite, strict=True) if k])
+        eps = None
+        if gps_c:
+            draws = np.random.Generator(np.random.PCG64(self._gp_seed(2)))
+            eps = draws.standard_normal((self.cfg.composite_samples, len(gps_c)))
 
         gp_g: GaussianProcessRegressor | None = None
         x_g = y_g = None
@@ -392,7 +422,9 @@ class BayesianOptimizer(Optimizer):
         first_acq = math.inf
         for k in range(batch):
 
-            def acquisition(z: np.ndarray, gp_f=gp_f, gp_g=gp_g, best=best) -> np.ndarray:
+            def acquisition(
+                z: np.ndarray, gp_f=gp_f, gp_g=gp_g, best=best, gps_c=gps_c
+            ) -> np.ndarray:
                 z = np.atleast_2d(z)
                 pof = np.ones(len(z))
                 if gp_g is not None:
@@ -401,6 +433,11 @@ class BayesianOptimizer(Optimizer):
                     pof = norm.cdf((margin - mu_g) / np.maximum(sd_g, 1e-12))
                 if best is None:
                     return pof
+                if gps_c and eps is not None:
+                    pred = [gp.predict(z, return_std=True) for gp in gps_c]
+                    mu_c = np.column_stack([m for m, _ in pred])
+                    sd_c = np.maximum(np.column_stack([sd for _, sd in pred]), 1e-12)
+                    return composite_expected_improvement(mu_c, sd_c, best, eps) * pof
                 mu, sd = gp_f.predict(z, return_std=True)
                 return expected_improvement(mu, sd, best) * pof
 
@@ -412,6 +449,13 @@ class BayesianOptimizer(Optimizer):
                 # Kriging believer: pretend the prediction was observed, keep hyperparameters.
                 z2 = z_best[None, :]
                 mu_new = gp_f.predict(z2)
+                if gps_c:
+                    mu_parts = [gp.predict(z2) for gp in gps_c]
+                    mu_new = np.max(np.column_stack(mu_parts), axis=1)
+                    gps_c = [
+                        refit_fixed(gp, np.vstack([gp.X_train_, z2]), np.append(gp.y_train_, m))
+                        for gp, m in zip(gps_c, mu_parts, strict=True)
+                    ]
                 x_f = np.vstack([x_f, z2])
                 y_f = np.append(y_f, mu_new)
                 gp_f = refit_fixed(gp_f, x_f, y_f)
@@ -425,6 +469,22 @@ class BayesianOptimizer(Optimizer):
                 if believed_feasible:
                     best = float(mu_new[0]) if best is None else min(best, float(mu_new[0]))
         return points, float(first_acq), scale
+
+    def _component_gps(
+        self, x_f: np.ndarray, evals: list[Evaluation]
+    ) -> list[GaussianProcessRegressor]:
+        """One GP per component (`composite`), when every observation carries the same number."""
+        if not self.cfg.composite or not evals:
+            return []
+        n = len(evals[0].components)
+        if n < 2 or any(len(ev.components) != n for ev in evals):
+            return []
+        c = np.asarray([ev.components for ev in evals], dtype=float)
+        if not np.all(np.isfinite(c)):
+            return []
+        return [
+            fit_gp(x_f, c[:, j], self._gp_seed(10 + j), self.cfg.noise_level_max) for j in range(n)
+        ]
 
     def _maximise(
         self, acquisition: Any, lo: np.ndarray, hi: np.ndarray

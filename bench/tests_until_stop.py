@@ -34,6 +34,11 @@ plant (case 2 under clipped-optimal control: −5 … +12 % over the design spac
 study picked; the study's own measured objective is kept as `measured_objective`. Seeded BO
 starts at the numerical grid optimum (the OPT-SIM answer).
 
+In rths mode the answer is also judged against the objective the study measured: re-tested by one
+simulated RTHS test at seed 0 and compared with the best feasible design of the same dense grid
+tested by simulated RTHS (`reference_optimum_<case>_rths.json`; grid test i has seed i). That is
+"the optimum of the same objective"; the two differ where the plant differs from the model.
+
 Cheap but honest: processed records are cached; a numerical test is evaluated once per design
 (the model is deterministic); a simulated RTHS test is reused only for the same design, record and
 per-test seed (its noise comes from that seed), which in practice never repeats inside a study; a
@@ -98,7 +103,9 @@ TARGET_WITHIN = 19  # of 20 seeds
 #: that the trust-region rule (shrink to 1.25 % of the range) ends the study: a global-only rule
 #: (0.1 %, patience 2) stopped 1-37 % above the optimum in 9-11 of 20 seeds. omega_f (0.5-15
 #: rad/s, a factor 30) is searched on a log scale, the rule for a positive frequency spanning
-#: more than a decade. The same rules for both cases except these two; the other local-phase
+#: more than a decade. Case 2's valley is a kink (floor 2's peak crosses floor 5's), so its BO
+#: is composite: one GP per DOF peak (numerically 27 tests, 18/20 within 1 %; one GP 37, 17/20).
+#: Case 1 keeps one GP (composite: 6 tests but 18/20; one GP 7, 20/20). The other local-phase
 #: values are the optimizer's defaults, written out.
 #: Both cases: the GP noise is capped at 1e-2 of the normalised variance (default).
 _BO_COMMON: dict[str, Any] = {

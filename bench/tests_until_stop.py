@@ -271,21 +271,15 @@ def _evaluator(case: str, mode: str) -> Evaluator:
     return _EVALUATORS[(case, mode)]
 
 
-def numerical_check(case: str, params: dict[str, float]) -> Evaluation:
-    """A design scored on the numerical (OPT-SIM) model: what "within 1 %" is judged on."""
-    spec = base_spec(case, "numerical")
+def check(case: str, params: dict[str, float], mode: str = "numerical") -> Evaluation:
+    """A design scored by one test (seed 0) in `mode`: what "within 1 %" is judged on.
+
+    "numerical": the OPT-SIM model; "rths": one simulated RTHS test, the "same objective" figure.
+    """
+    spec = base_spec(case, mode)
     assert spec.records is not None and spec.constraint is not None
     ref = spec.records[0]
-    m = _evaluator(case, "numerical")(TestTask(0, 0, 0, params, ref.id, float(ref.scale), 0))
-    return score_candidate(dict(params), [m], spec.constraint.limit_m)
-
-
-def rths_check(case: str, params: dict[str, float]) -> Evaluation:
-    """A design scored by one simulated RTHS test at seed 0: the "same objective" figure."""
-    spec = base_spec(case, "rths")
-    assert spec.records is not None and spec.constraint is not None
-    ref = spec.records[0]
-    m = _evaluator(case, "rths")(TestTask(0, 0, 0, params, ref.id, float(ref.scale), 0))
+    m = _evaluator(case, mode)(TestTask(0, 0, 0, params, ref.id, float(ref.scale), 0))
     return score_candidate(dict(params), [m], spec.constraint.limit_m)
 
 
@@ -501,7 +495,7 @@ def run_one(args: tuple[str, str, str, int]) -> dict[str, Any]:
     started = time.perf_counter()
     result = run_campaign(spec, _evaluator(case, mode))
     measured = result.best
-    best = None if measured is None else numerical_check(case, measured.params)
+    best = None if measured is None else check(case, measured.params)
     f_star = float(optimum["best_objective"])
     error = None if best is None else (best.objective - f_star) / abs(f_star)
     return {
@@ -530,7 +524,7 @@ def _same_objective(case: str, measured: Evaluation | None) -> dict[str, Any]:
     optimum = _RTHS_OPTIMA.get(case)
     if optimum is None or measured is None:
         return {}
-    again = rths_check(case, measured.params)
+    again = check(case, measured.params, "rths")
     f_star = float(optimum["best_objective"])
     error = (again.objective - f_star) / abs(f_star)
     return {

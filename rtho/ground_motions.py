@@ -365,6 +365,34 @@ def _biquad_pass(
     return za0, za1, zb0, zb1, zc0, zc1, zd0, zd1
 
 
+@numba.njit(cache=True, error_model="numpy", _nrt=False, inline="always")
+def _cascade_pass(
+    y: np.ndarray,
+    r: tuple[int, int, int, int],
+    i0: int,
+    i1: int,
+    step: int,
+    sos: np.ndarray,
+    zi: np.ndarray,
+    e: tuple[float, float, float, float],
+) -> None:
+    """Every section in turn over four rows (one direction of filtfilt); each section starts
+    from zi · e, e the rows' edge values (scipy: zi of every section · ext_0 / ext_-1)."""
+    for s in range(sos.shape[0]):
+        b = (sos[s, 0], sos[s, 1], sos[s, 2], sos[s, 4], sos[s, 5])
+        z = (
+            zi[s, 0] * e[0],
+            zi[s, 1] * e[0],
+            zi[s, 0] * e[1],
+            zi[s, 1] * e[1],
+            zi[s, 0] * e[2],
+            zi[s, 1] * e[2],
+            zi[s, 0] * e[3],
+            zi[s, 1] * e[3],
+        )
+        _biquad_pass(y, r, i0, i1, step, b, z)
+
+
 @numba.njit(cache=True, error_model="numpy", _nrt=False)
 def _sosfiltfilt_peaks(
     x: np.ndarray, sos: np.ndarray, zi: np.ndarray, edge: int, y: np.ndarray, peaks: np.ndarray
@@ -381,7 +409,6 @@ def _sosfiltfilt_peaks(
     Compiled without the NRT: no allocation, no reference counting.
     """
     rows, n = x.shape
-    ns = sos.shape[0]
     m = n + 2 * edge
     for c in range(rows):
         x0 = x[c, 0]
@@ -395,34 +422,9 @@ def _sosfiltfilt_peaks(
         # four rows per group; a short last group repeats its last row (results discarded)
         r = (g, min(g + 1, rows - 1), min(g + 2, rows - 1), min(g + 3, rows - 1))
         e0 = (y[r[0], 0], y[r[1], 0], y[r[2], 0], y[r[3], 0])
-        for s in range(ns):
-            b = (sos[s, 0], sos[s, 1], sos[s, 2], sos[s, 4], sos[s, 5])
-            z = (
-                zi[s, 0] * e0[0],
-                zi[s, 1] * e0[0],
-                zi[s, 0] * e0[1],
-                zi[s, 1] * e0[1],
-                zi[s, 0] * e0[2],
-                zi[s, 1] * e0[2],
-                zi[s, 0] * e0[3],
-                zi[s, 1] * e0[3],
-            )
-            _biquad_pass(y, r, 0, m, 1, b, z)
-            # the next section starts from ext_0 again (scipy: zi of every section · ext_0)
+        _cascade_pass(y, r, 0, m, 1, sos, zi, e0)
         e1 = (y[r[0], m - 1], y[r[1], m - 1], y[r[2], m - 1], y[r[3], m - 1])
-        for s in range(ns):
-            b = (sos[s, 0], sos[s, 1], sos[s, 2], sos[s, 4], sos[s, 5])
-            z = (
-                zi[s, 0] * e1[0],
-                zi[s, 1] * e1[0],
-                zi[s, 0] * e1[1],
-                zi[s, 1] * e1[1],
-                zi[s, 0] * e1[2],
-                zi[s, 1] * e1[2],
-                zi[s, 0] * e1[3],
-                zi[s, 1] * e1[3],
-            )
-            _biquad_pass(y, r, m - 1, -1, -1, b, z)
+        _cascade_pass(y, r, m - 1, -1, -1, sos, zi, e1)
     for c in range(rows):
         pk = 0.0
         for i in range(edge, edge + n):

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from support.optim import assert_continues_identically
 
 from rtho.optimizers import Evaluation, make_optimizer, optimizer_from_state, validate_settings
 from rtho.optimizers.bo import expected_improvement
@@ -134,15 +135,7 @@ def test_state_round_trip_continues_identically() -> None:
         opt.tell([evaluate(p) for p in opt.ask()])
     state = json.loads(json.dumps(opt.state_dict(), allow_nan=False))
     clone = optimizer_from_state(state)
-    for _ in range(3):
-        if opt.done:
-            break
-        a, b = opt.ask(), clone.ask()
-        assert a == b
-        evs = [evaluate(p) for p in a]
-        opt.tell(evs)
-        clone.tell(evs)
-    assert opt.state_dict() == clone.state_dict()
+    assert_continues_identically(opt, clone, evaluate, 3)
 
 
 def test_expected_improvement() -> None:

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from support.optim import assert_continues_identically
 
 from rtho.optimizers import Evaluation, make_optimizer, optimizer_from_state
 from rtho.optimizers.bo import fit_gp, make_kernel
@@ -108,12 +109,4 @@ def test_state_round_trip_in_the_local_phase() -> None:
     assert opt.phase == "local" and not opt.done
     clone = optimizer_from_state(json.loads(json.dumps(opt.state_dict(), allow_nan=False)))
     assert clone.phase == "local" and clone.tr_length == opt.tr_length
-    for _ in range(2):
-        if opt.done:
-            break
-        a, b = opt.ask(), clone.ask()
-        assert a == b
-        evs = [evaluate(p) for p in a]
-        opt.tell(evs)
-        clone.tell(evs)
-    assert opt.state_dict() == clone.state_dict()
+    assert_continues_identically(opt, clone, evaluate, 2)

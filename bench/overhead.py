@@ -6,13 +6,17 @@ Per backend, one real server process (`python -m rtho.cli serve`, RTHO_RATE_LIMI
 per agent count N (1 and 8) a fresh two-story numerical PSO study with a wide swarm (100
 particles × 1 record, `stall_iterations` 0, far more tests than a run can do) that N agent
 clients (a warmed pool of processes, one agent token each, the typed `server.client.RthoClient`)
-drive for `--seconds` (10; quick 5): claim, then upload a small precomputed result (a distinct
-0.5-s, 6-channel NPZ per test, built outside the timed calls), so the server does all its real
-work (lease, checksum, blob store, metrics from the channels, scoring and `tell` at the end of
-each generation) but no simulation runs. The study is stopped before the next run. Per test:
-the claim and upload round trips (median and p95, ms); throughput: tests done / wall time from
-the start to the last accepted upload (generation barriers included: while a generation's last
-results are awaited, the agents poll every 5 ms).
+drive for `--seconds` (10; quick 5) the way `rig_agent` does: upload a small precomputed result
+(a distinct 0.5-s, 6-channel NPZ per test, built outside the timed calls) that also claims the
+next test (`claim_next`, one round trip), and claim on its own only when that answer held no
+job; `--no-piggyback` claims and uploads separately (two round trips per test). So the server
+does all its real work (lease, checksum, blob store, metrics from the channels, scoring and
+`tell` at the end of each generation) but no simulation runs. The study is stopped before the
+next run. Per test: its claim round trip (0 when the job came with the previous upload) plus its
+upload round trip (median and p95, ms); per call, the plain claims and the uploads (each
+including the next claim when piggybacked); throughput: tests done / wall time from the start
+to the last accepted upload (generation barriers included: while a generation's last results
+are awaited, the agents poll every 5 ms).
 
 Optuna, in the same run: `study.ask()` → `suggest_float` → `study.tell()` on its RDB storage
 (SQLite file; PostgreSQL schema `optuna_bench` of the database `rtho_bench`), RandomSampler so
@@ -101,18 +105,18 @@ def _warm(what: str) -> int:
     return os.getpid()
 
 
-def _agent_worker(args: tuple[str, str, str, int, float, int]) -> dict[str, Any]:
-    """One agent client: claim / upload until the study is over or the deadline passes."""
+def _agent_worker(args: tuple[str, str, str, int, float, int, bool]) -> dict[str, Any]:
+    """One agent client: (claim) / upload until the study is over or the deadline passes."""
     import hashlib
-    import json as _json
 
-    from server.client import ApiError, RthoClient
+    from server.client import ApiError, Job, RthoClient
 
-    base_url, token, name, offset, deadline_s, stride = args
+    base_url, token, name, offset, deadline_s, stride, piggyback = args
     blobs = [small_channels(offset + stride * j) for j in range(64)]
     shas = [hashlib.sha256(b).hexdigest() for b in blobs]
-    claim_ms: list[float] = []
+    claim_ms: list[float] = []  # plain claims that returned a job
     upload_ms: list[float] = []
+    test_ms: list[float] = []  # per test: its plain claim (0 if piggybacked) + its upload
     polls = 0
     last_done = time.monotonic()
     deadline = time.monotonic() + deadline_s
@@ -121,18 +125,23 @@ def _agent_worker(args: tuple[str, str, str, int, float, int]) -> dict[str, Any]
         agent_id = client.register_agent(name, "numerical")
         empty_since: float | None = None
         n = 0
+        job: Job | None = None  # the job that came with the last upload
         while time.monotonic() < deadline:
-            t0 = time.perf_counter()
-            job = client.claim(agent_id)
-            t1 = time.perf_counter()
+            claimed_ms = 0.0
             if job is None:
-                polls += 1
-                if empty_since is None:
-                    empty_since = time.monotonic()
-                elif time.monotonic() - empty_since > 3.0:  # study over (or stalled)
-                    break
-                time.sleep(0.005)
-                continue
+                t0 = time.perf_counter()
+                job = client.claim(agent_id)
+                t1 = time.perf_counter()
+                if job is None:
+                    polls += 1
+                    if empty_since is None:
+                        empty_since = time.monotonic()
+                    elif time.monotonic() - empty_since > 3.0:  # study over (or stalled)
+                        break
+                    time.sleep(0.005)
+                    continue
+                claimed_ms = 1e3 * (t1 - t0)
+                claim_ms.append(claimed_ms)
             empty_since = None
             k = n % len(blobs)
             # a distinct blob per test: vary it with the test id (cheap: rebuild on wrap)
@@ -151,22 +160,23 @@ def _agent_worker(args: tuple[str, str, str, int, float, int]) -> dict[str, Any]
             }
             t2 = time.perf_counter()
             try:
-                client._json(
-                    "POST",
-                    f"/api/tests/{job.test_id}/result",
-                    data={"meta": _json.dumps(meta)},
-                    files={"channels": ("channels.npz", blobs[k], "application/octet-stream")},
-                )
+                if piggyback:
+                    _, nxt = client.upload_and_claim(job.test_id, meta, blobs[k], agent_id)
+                else:
+                    client.upload_result(job.test_id, meta, blobs[k])
+                    nxt = None
             except ApiError as exc:
                 return {"error": f"upload of test {job.test_id}: {exc}"}
             t3 = time.perf_counter()
-            claim_ms.append(1e3 * (t1 - t0))
             upload_ms.append(1e3 * (t3 - t2))
+            test_ms.append(claimed_ms + upload_ms[-1])
             last_done = time.monotonic()
             n += 1
+            job = nxt
     return {
         "claim_ms": claim_ms,
         "upload_ms": upload_ms,
+        "test_ms": test_ms,
         "client_cpu_s": time.process_time() - cpu0,
         "empty_polls": polls,
         "last_done_monotonic": last_done,
@@ -177,10 +187,10 @@ def _summarise(parts: list[dict[str, Any]], wall: float) -> dict[str, Any]:
     errors = [p["error"] for p in parts if "error" in p]
     claim = [x for p in parts for x in p.get("claim_ms", [])]
     upload = [x for p in parts for x in p.get("upload_ms", [])]
-    pairs = ((p.get("claim_ms", []), p.get("upload_ms", [])) for p in parts)
-    total = [c + u for cl, up in pairs for c, u in zip(cl, up, strict=True)]
+    total = [x for p in parts for x in p.get("test_ms", [])]
     return {
         "tests": len(total),
+        "plain_claims": len(claim),  # the other tests' jobs came with the previous upload
         "wall_s": wall,
         "tests_per_s": len(total) / max(1e-9, wall),  # start to the last accepted upload
         "median_ms": statistics.median(total) if total else float("nan"),
@@ -206,6 +216,7 @@ def run_rtho(
     seconds: float,
     pool: Any,
     server_workers: int = 1,
+    piggyback: bool = True,
 ) -> list[dict[str, Any]]:
     """One server (`server_workers` processes) per backend; per agent count a fresh study
     driven for `seconds`."""
@@ -228,7 +239,15 @@ def run_rtho(
                 sid = int(study["id"])
                 t0 = time.monotonic()
                 jobs = [
-                    (server.base_url, tok, f"ovh-{n}-{i}", 10_000 * i + 1_000_000 * n, seconds, 1)
+                    (
+                        server.base_url,
+                        tok,
+                        f"ovh-{n}-{i}",
+                        10_000 * i + 1_000_000 * n,
+                        seconds,
+                        1,
+                        piggyback,
+                    )
                     for i, tok in enumerate(agent_tokens[:n])
                 ]
                 assert server.proc is not None
@@ -251,6 +270,7 @@ def run_rtho(
                         "backend": backend,
                         "agents": n,
                         "server_workers": server_workers,
+                        "piggyback": piggyback,
                         "study_status": final["status"],
                         "generation": final.get("generation"),
                         "fsync_ms": fsync_ms,
@@ -345,6 +365,8 @@ def _rtho_rows(r: dict[str, Any]) -> list[Row]:
     workers = int(r.get("server_workers", 1))
     backend = r["backend"] + (f" ({workers} server processes)" if workers > 1 else "")
     note = f"{r['tests']} tests"
+    if r.get("piggyback", True):
+        note += f" ({r['tests'] - r.get('plain_claims', 0)} claimed with the previous upload)"
     if r["errors"]:
         note += f"; errors: {r['errors'][0][:120]}"
     is_target = n == 8 and r["backend"] == "postgresql"
@@ -356,7 +378,10 @@ def _rtho_rows(r: dict[str, Any]) -> list[Row]:
             TARGET_MEDIAN_MS_1 if n == 1 and workers == 1 else None,
             "lower" if n == 1 and workers == 1 else "",
             "{:.2f}",
-            note + f"; claim {r['claim_median_ms']:.1f} / upload {r['upload_median_ms']:.1f} ms",
+            note
+            + f"; plain claim {r['claim_median_ms']:.1f} / upload"
+            + (" + next claim" if r.get("piggyback", True) else "")
+            + f" {r['upload_median_ms']:.1f} ms",
         ),
         Row(
             f"RTHO {backend}, {n} agent(s): p95 ms/test",
@@ -419,6 +444,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--seconds", type=float, default=None, help="length of each run, s (default 10, quick 5)"
     )
+    parser.add_argument(
+        "--no-piggyback",
+        action="store_true",
+        help="claim and upload in separate round trips (no claim_next on the upload)",
+    )
     args = parser.parse_args(argv)
     seconds = args.seconds or (5.0 if args.quick else 10.0)
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
@@ -452,7 +482,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if not counts:
                     continue
                 try:
-                    runs = run_rtho(backend, counts, root, seconds, pool, workers)
+                    runs = run_rtho(
+                        backend, counts, root, seconds, pool, workers, not args.no_piggyback
+                    )
                 except Exception as exc:
                     results.append(
                         {"backend": backend, "server_workers": workers, "error": str(exc)}
@@ -485,6 +517,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "seconds_per_run": seconds,
             "swarm": SWARM,
             "n_samples": N_SAMPLES,
+            "piggyback": not args.no_piggyback,
             "rtho": results,
             "optuna": optuna_results,
         },

@@ -10,6 +10,10 @@ One `Agent` drives one rig (simulated plant, numerical model or a hardware targe
    rig kind, or is measured on the rig (`rtho.rths.identification.identify`) and uploaded;
 5. run it with `rtho.rths.loop.run_test` in the main thread (the stability gate runs inside);
 6. put the result in the outbox, upload it, delete it once the server acknowledged it.
+   The upload of the outbox's last result also asks for the next test (`claim_next`), so one
+   round trip delivers a result and claims the next job; when its answer holds no job (none
+   queued, a duplicate, a refused claim) the agent claims normally at step 3. It never asks
+   while another result is still undelivered, nor when it is shutting down or done.
 
 While a test runs, a heartbeat thread extends the lease. It shares nothing with the loop except
 threading.Events: a heartbeat reply "stop" (immediate pause/stop on the server) or a lost lease
@@ -358,6 +362,7 @@ class Agent:
         self.outbox = Outbox(config.data_dir / "outbox")
         self.client = self._new_client()
         self.agent_id: int | None = None
+        self._next_job: Job | None = None  # claimed with the last upload, not started yet
         self.rig: Any = None
         self.tests_run = 0
         self.failures = 0  # tests that could not run here (rig fault, preparation error)
@@ -463,22 +468,41 @@ class Agent:
 
     # -- outbox ---------------------------------------------------------------------------------
 
-    def _deliver(self, entry: OutboxEntry) -> None:
+    def _may_claim_with_upload(self) -> bool:
+        """Whether an upload may also claim the next job (the agent would claim right after)."""
+        return (
+            self.agent_id is not None
+            and self._next_job is None
+            and not self.shutdown.is_set()
+            and not self._done()
+        )
+
+    def _deliver(self, entry: OutboxEntry, last: bool = False) -> None:
+        """Deliver one outbox entry; the `last` pending result also claims the next job."""
         if entry.kind == "result":
-            answer = self.client.upload_result(
-                int(entry.test_id), entry.meta(), entry.channels_bytes()
-            )
+            test_id, meta, npz = int(entry.test_id), entry.meta(), entry.channels_bytes()
+            if last and self._may_claim_with_upload():
+                assert self.agent_id is not None
+                answer, self._next_job = self.client.upload_and_claim(
+                    test_id, meta, npz, self.agent_id
+                )
+                if answer.get("claim_error"):
+                    self.log.warning("next test not claimed: %s", answer["claim_error"])
+            else:
+                answer = self.client.upload_result(test_id, meta, npz)
             dup = " (already there: duplicate)" if answer.get("duplicate") else ""
-            self.log.info("result of test %s delivered%s", entry.test_id, dup)
+            nxt = f"; next test {self._next_job.test_id}" if self._next_job is not None else ""
+            self.log.info("result of test %s delivered%s%s", entry.test_id, dup, nxt)
         else:
             self.client.report_interrupted(int(entry.test_id), entry.lease_token, entry.reason)
             self.log.info("test %s reported interrupted (%s)", entry.test_id, entry.reason)
 
     def flush_outbox(self) -> bool:
         """Deliver every pending entry, oldest first; True when the outbox is empty."""
-        for entry in self.outbox.pending():
+        entries = self.outbox.pending()
+        for entry in entries:
             try:
-                self._deliver(entry)
+                self._deliver(entry, last=entry is entries[-1])
             except httpx.TransportError as exc:
                 self.outbox.record_attempt(entry, f"{type(exc).__name__}: {exc}")
                 self.log.warning(
@@ -780,12 +804,17 @@ class Agent:
                 if self._done():
                     self.log.info("ran %d test(s): done", self.tests_run)
                     break
+                if self.shutdown.is_set():  # a signal during the delivery: start nothing new
+                    break
                 m.set(S.CLAIMING)
+                job, self._next_job = self._next_job, None  # set if it came with the last upload
+                waited = 0.0
                 try:
                     assert self.agent_id is not None
-                    asked = time.monotonic()
-                    job = self.client.claim(self.agent_id, wait_s=self.claim_wait_s)
-                    waited = time.monotonic() - asked
+                    if job is None:
+                        asked = time.monotonic()
+                        job = self.client.claim(self.agent_id, wait_s=self.claim_wait_s)
+                        waited = time.monotonic() - asked
                 except (httpx.TransportError, ApiError) as exc:
                     if isinstance(exc, ApiError) and exc.status in (401, 403):
                         self.log.error("claim refused: %s", exc)
@@ -831,7 +860,13 @@ class Agent:
                 if self.abort_now.is_set():
                     status = EXIT_INTERRUPTED
                     break
-            # leaving: deliver what is left (bounded), then stop
+            # leaving: give back a job claimed with the last upload but not started (so it is
+            # re-queued now, not at its lease expiry), deliver what is left (bounded), then stop
+            if self._next_job is not None:
+                unstarted, self._next_job = self._next_job, None
+                self.outbox.put_interrupted(
+                    unstarted.test_id, unstarted.lease_token, "agent stopping: test not started"
+                )
             if self.outbox.pending() and m.state is S.IDLE:
                 m.set(S.UPLOADING, "before exit")
                 if not self._upload_phase(time.monotonic() + self.shutdown_upload_s):

@@ -9,6 +9,7 @@ timeouts) propagate as `httpx.TransportError` so that callers such as the agent 
     job = client.claim(agent_id)          # Job | None
     reply = client.heartbeat(job.test_id, job.lease_token)
     client.upload_result(job.test_id, ResultMeta(lease_token=job.lease_token, ...), npz_bytes)
+    answer, job = client.upload_and_claim(test_id, meta, npz_bytes, agent_id)  # + next job
 """
 
 from __future__ import annotations
@@ -263,7 +264,10 @@ class RthoClient:
         response = self._request("POST", f"/api/agents/{agent_id}/claim", params=params)
         if response.status_code == 204:
             return None
-        job = response.json()
+        return self._job(response.json())
+
+    def _job(self, job: dict[str, Any]) -> Job:
+        """A claimed job's payload as a Job, its record's samples filled (fetched once)."""
         if not job["record"].get("acceleration"):
             header = job["record"]
             record = self.record_samples(header["id"], header["sha256"])
@@ -313,12 +317,39 @@ class RthoClient:
         Fills `channels_sha256` when missing. A repeated identical upload answers 200 with
         `"duplicate": true`; a stale lease token raises ApiError(409).
         """
+        return self._upload(test_id, meta, npz_bytes, None)
+
+    def upload_and_claim(
+        self, test_id: int, meta: ResultMeta | dict[str, Any], npz_bytes: bytes, agent_id: int
+    ) -> tuple[dict[str, Any], Job | None]:
+        """POST /api/tests/{id}/result?claim_next={agent_id}: deliver a result and, in the same
+        round trip, claim the agent's next job (claim's rules) → (answer, Job or None).
+
+        None: no test is queued for the agent now, the upload was a duplicate, or the claim
+        was refused (`answer["claim_error"]`); claim normally then.
+        """
+        answer = self._upload(test_id, meta, npz_bytes, agent_id)
+        job = answer.pop("next", None)
+        return answer, (self._job(job) if job else None)
+
+    def _upload(
+        self,
+        test_id: int,
+        meta: ResultMeta | dict[str, Any],
+        npz_bytes: bytes,
+        claim_next: int | None,
+    ) -> dict[str, Any]:
         data = meta.model_dump() if isinstance(meta, ResultMeta) else dict(meta)
         if not data.get("channels_sha256"):
             data["channels_sha256"] = hashlib.sha256(npz_bytes).hexdigest()
         files = {"channels": ("channels.npz", npz_bytes, "application/octet-stream")}
+        params = {"claim_next": claim_next} if claim_next is not None else None
         return self._json(
-            "POST", f"/api/tests/{test_id}/result", data={"meta": json.dumps(data)}, files=files
+            "POST",
+            f"/api/tests/{test_id}/result",
+            data={"meta": json.dumps(data)},
+            files=files,
+            params=params,
         )
 
     def report_interrupted(self, test_id: int, lease_token: str, reason: str) -> dict[str, Any]:

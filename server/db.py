@@ -4,7 +4,8 @@ SQLite: WAL journal, busy_timeout, foreign keys and `BEGIN IMMEDIATE` for every 
 transaction (the pysqlite recipe from the SQLAlchemy docs: disable the driver's own BEGIN and emit
 ours in the "begin" event), so a transaction that reads and then writes never hits
 SQLITE_BUSY on upgrade. Read-only sessions (`read_session`) use a plain deferred `BEGIN`.
-PostgreSQL: psycopg 3 with pre-ping.
+PostgreSQL: psycopg 3 with pre-ping. The per-test hot paths (claim, upload) use Core
+transactions (`begin`, `begin_read`) instead of ORM sessions.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -68,9 +69,8 @@ class Database:
         self.engine = make_engine(url, **engine_kwargs)
         self.sqlite = is_sqlite(url)
         self._write = sessionmaker(self.engine, expire_on_commit=False)
-        self._read = sessionmaker(
-            self.engine.execution_options(rtho_readonly=True), expire_on_commit=False
-        )
+        self._read_engine = self.engine.execution_options(rtho_readonly=True)
+        self._read = sessionmaker(self._read_engine, expire_on_commit=False)
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -83,6 +83,18 @@ class Database:
         """A read-only transaction (on SQLite a deferred BEGIN, so readers never block)."""
         with self._read() as session, session.begin():
             yield session
+
+    @contextmanager
+    def begin(self) -> Iterator[Connection]:
+        """A write transaction on a Core connection (no ORM session): commits on success."""
+        with self.engine.begin() as connection:
+            yield connection
+
+    @contextmanager
+    def begin_read(self) -> Iterator[Connection]:
+        """A read-only transaction on a Core connection (SQLite: a deferred BEGIN)."""
+        with self._read_engine.begin() as connection:
+            yield connection
 
     def dispose(self) -> None:
         """Close every pooled connection."""

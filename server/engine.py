@@ -43,10 +43,15 @@ expired on `max_attempts` claims) or whose result is `aborted` / `refused` gets 
 metrics, which `score_candidate` turns into an infeasible evaluation with
 `INVALID_OBJECTIVE` / `INVALID_VIOLATION` (it can never beat a measured design). The candidate's
 `reason` says why.
+
+An upload may also claim the uploader's next job (`claim_next`): the claim (same statement and
+rules as `claim`) runs in the accepting transaction, or right after the study advanced when
+that upload completed the generation; a duplicate upload never claims.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import secrets
@@ -54,7 +59,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import bindparam, func, select, text, update
+from sqlalchemy import Connection, bindparam, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session, defer
 
 from rtho.campaign import generation_fits, score_generation, tasks_for_generation
@@ -87,18 +92,26 @@ log = logging.getLogger("rtho.engine")
 # Prebuilt Core statements of the per-test hot paths (claim, upload): built once, their compiled
 # form is cached by SQLAlchemy, and no ORM machinery runs for them.
 _TESTS, _STUDIES, _AGENTS = TestJob.__table__, Study.__table__, Agent.__table__
+_RESULTS, _CANDIDATES = Result.__table__, Candidate.__table__
 _AGENT_BEAT = (
     update(_AGENTS)
     .where(_AGENTS.c.id == bindparam("aid"))
     .values(last_heartbeat_at=bindparam("now"))
     .returning(_AGENTS.c.user_id, _AGENTS.c.rig_kind)
 )
+# the same for an agent token: only its own agent (or one registered without a token)
+_AGENT_BEAT_OWN = (
+    update(_AGENTS)
+    .where(
+        _AGENTS.c.id == bindparam("aid"),
+        or_(_AGENTS.c.user_id.is_(None), _AGENTS.c.user_id == bindparam("uid")),
+    )
+    .values(last_heartbeat_at=bindparam("now"))
+    .returning(_AGENTS.c.user_id, _AGENTS.c.rig_kind)
+)
 _AGENT_OWNER = select(_AGENTS.c.user_id).where(_AGENTS.c.id == bindparam("aid"))
 _TEST_STUDY = select(_TESTS.c.study_id).where(_TESTS.c.id == bindparam("tid"))
 _TEST_LEASE = select(_TESTS.c.status, _TESTS.c.lease_token).where(_TESTS.c.id == bindparam("tid"))
-_STUDY_STATE = select(_STUDIES.c.status, _STUDIES.c.generation).where(
-    _STUDIES.c.id == bindparam("sid")
-)
 _UNFINISHED = (
     select(_TESTS.c.id)
     .where(
@@ -107,6 +120,32 @@ _UNFINISHED = (
         _TESTS.c.status.not_in((queue.DONE, queue.FAILED)),
     )
     .limit(1)
+)
+# after an upload: the study's status and whether its current generation has unfinished tests
+_STUDY_DUE = select(
+    _STUDIES.c.status,
+    exists()
+    .where(
+        _TESTS.c.study_id == _STUDIES.c.id,
+        _TESTS.c.generation == _STUDIES.c.generation,
+        _TESTS.c.status.not_in((queue.DONE, queue.FAILED)),
+    )
+    .label("unfinished"),
+).where(_STUDIES.c.id == bindparam("sid"))
+# every test of a generation with its result, for scoring (one statement, not one per test)
+_GENERATION_RESULTS = (
+    select(
+        _TESTS.c.id,
+        _TESTS.c.candidate_index,
+        _TESTS.c.record_index,
+        _TESTS.c.status,
+        _TESTS.c.fail_reason,
+        _RESULTS.c.status.label("result_status"),
+        _RESULTS.c.reason.label("result_reason"),
+        _RESULTS.c.metrics,
+    )
+    .select_from(_TESTS.outerjoin(_RESULTS, _RESULTS.c.test_id == _TESTS.c.id))
+    .where(_TESTS.c.study_id == bindparam("sid"), _TESTS.c.generation == bindparam("gen"))
 )
 
 
@@ -301,36 +340,48 @@ class Engine:
         generation: int,
         batch: list[dict[str, float]],
     ) -> None:
-        candidates: list[Candidate] = []
-        for index, params in enumerate(batch):
-            cand = Candidate(
-                study_id=study.id,
-                generation=generation,
-                index=index,
-                params={k: float(v) for k, v in params.items()},
-                status="pending",
+        # two bulk INSERTs (candidates, then their tests), not one unit-of-work object per row
+        conn = session.connection()
+        cand_ids = (
+            conn.execute(
+                insert(_CANDIDATES).returning(_CANDIDATES.c.id, sort_by_parameter_order=True),
+                [
+                    {
+                        "study_id": study.id,
+                        "generation": generation,
+                        "index": index,
+                        "params": {k: float(v) for k, v in params.items()},
+                        "status": "pending",
+                    }
+                    for index, params in enumerate(batch)
+                ],
             )
-            session.add(cand)
-            candidates.append(cand)
-        session.flush()
+            .scalars()
+            .all()
+        )
         tasks = tasks_for_generation(spec, generation, batch)
-        for task in tasks:
-            session.add(
-                TestJob(
-                    study_id=study.id,
-                    candidate_id=candidates[task.candidate_index].id,
-                    generation=generation,
-                    candidate_index=task.candidate_index,
-                    record_index=task.record_index,
-                    record_id=task.record_id,
-                    scale=task.scale,
-                    seed=task.seed,
-                    params=dict(task.params),
-                    rig_kind=study.rig_kind,
-                    status=queue.QUEUED,
-                    attempts=0,
-                    created_at=utcnow(),
-                )
+        now = utcnow()
+        if tasks:
+            conn.execute(
+                insert(_TESTS),
+                [
+                    {
+                        "study_id": study.id,
+                        "candidate_id": cand_ids[task.candidate_index],
+                        "generation": generation,
+                        "candidate_index": task.candidate_index,
+                        "record_index": task.record_index,
+                        "record_id": task.record_id,
+                        "scale": task.scale,
+                        "seed": task.seed,
+                        "params": dict(task.params),
+                        "rig_kind": study.rig_kind,
+                        "status": queue.QUEUED,
+                        "attempts": 0,
+                        "created_at": now,
+                    }
+                    for task in tasks
+                ],
             )
         study.generation = generation
         emit(
@@ -469,23 +520,23 @@ class Engine:
 
     # -- generations ----------------------------------------------------------------------------
 
-    def _metrics_of(self, session: Session, test: TestJob) -> tuple[dict[str, Any], str | None]:
-        """Server metrics of one finished test.
+    @staticmethod
+    def _metrics_of(row: Any) -> tuple[dict[str, Any], str | None]:
+        """Server metrics of one finished test (a `_GENERATION_RESULTS` row).
 
         They were recomputed by the server from the uploaded channels (checksum verified) when
         the result was accepted (`verify_upload`), never taken from the agent, so the generation
         can be scored without re-reading and re-filtering every blob under the study lock.
         """
-        if test.status == queue.FAILED:
-            return {"peak_abs_acc": None, "peak_drift": None}, test.fail_reason or "test failed"
-        result = session.execute(select(Result).where(Result.test_id == test.id)).scalar_one()
-        if result.status != "completed":
-            why = f"test {test.id} {result.status}: {result.reason or 'no reason given'}"
+        if row.status == queue.FAILED:
+            return {"peak_abs_acc": None, "peak_drift": None}, row.fail_reason or "test failed"
+        if row.result_status != "completed":
+            why = f"test {row.id} {row.result_status}: {row.result_reason or 'no reason given'}"
             return {"peak_abs_acc": None, "peak_drift": None}, why
-        metrics = dict(result.metrics or {})
+        metrics = dict(row.metrics or {})
         peaks = (metrics.get("peak_abs_acc"), metrics.get("peak_drift"))
         if not all(isinstance(v, int | float) and math.isfinite(v) for v in peaks):
-            return metrics, f"test {test.id}: the measured channels give no finite peak"
+            return metrics, f"test {row.id}: the measured channels give no finite peak"
         return metrics, None
 
     @staticmethod
@@ -513,14 +564,12 @@ class Engine:
         n_records = len(spec.records or [])
         grid: list[list[dict[str, Any]]] = [[{} for _ in range(n_records)] for _ in candidates]
         reasons: list[list[str]] = [[] for _ in candidates]
-        tests = session.execute(
-            select(TestJob).where(TestJob.study_id == study.id, TestJob.generation == gen)
-        ).scalars()
-        for test in tests:
-            metrics, why = self._metrics_of(session, test)
-            grid[test.candidate_index][test.record_index] = metrics
+        rows = session.connection().execute(_GENERATION_RESULTS, {"sid": study.id, "gen": gen})
+        for row in rows:
+            metrics, why = self._metrics_of(row)
+            grid[row.candidate_index][row.record_index] = metrics
             if why:
-                reasons[test.candidate_index].append(why)
+                reasons[row.candidate_index].append(why)
         batch = [dict(c.params) for c in candidates]
         evaluations = score_generation(spec, batch, grid)
         opt = optimizer_from_state(decode_json(study.optimizer_state))
@@ -645,8 +694,6 @@ class Engine:
                 return self.record_samples(record_id, own)
         name, dt, acc = load_ground_motion(session, record_id)
         data = np.ascontiguousarray(acc, dtype="<f8").tobytes()
-        import hashlib
-
         samples = RecordSamples(record_id, name, float(dt), data, hashlib.sha256(data).hexdigest())
         self._records[record_id] = samples
         return samples
@@ -660,15 +707,16 @@ class Engine:
         return int(study_id)
 
     @staticmethod
-    def _agent_owner(session: Session, agent_id: int) -> int | None:
+    def _agent_owner(session: Session | Connection, agent_id: int) -> int | None:
         """The user id of the token that registered the agent (it may change on re-register)."""
-        return session.connection().execute(_AGENT_OWNER, {"aid": agent_id}).scalar()
+        conn = session if isinstance(session, Connection) else session.connection()
+        return conn.execute(_AGENT_OWNER, {"aid": agent_id}).scalar()
 
-    def _job_fields(self, session: Session, study_id: int) -> dict[str, Any]:
+    def _job_fields(self, conn: Connection, study_id: int) -> dict[str, Any]:
         """The fields of a study's jobs that come from its (immutable) spec."""
         known = self._study_job_fields.get(study_id)
         if known is None:
-            row = session.execute(
+            row = conn.execute(
                 select(Study.case, Study.mode, Study.spec).where(Study.id == study_id)
             ).one()
             known = {
@@ -706,78 +754,94 @@ class Engine:
         The job names its record by id and sha256; agents fetch the samples once from
         GET /api/records/{id}/samples and keep them (server.client does).
         """
-        with self.db.session() as session:
+        with self.db.begin() as conn:
             if not self.db.sqlite:
                 # A claim is not a measurement: if PostgreSQL crashes before this commit
                 # reaches disk, the test is simply still queued and the holder's upload is
                 # refused as stale (409), so the claim need not wait for the WAL flush.
-                session.execute(text("SET LOCAL synchronous_commit TO OFF"))
-            # the agent's heartbeat and its owner and rig kind in one statement
-            beat = {"aid": agent_id, "now": utcnow()}
-            agent = session.connection().execute(_AGENT_BEAT, beat).first()
-            if agent is None:
-                raise queue.NotFound(f"agent {agent_id} not found; register first")
-            owner, rig_kind = agent
-            if user_id is not None and owner not in (None, user_id):
-                raise queue.NotYours(f"agent {agent_id} belongs to another token")
-            claimed = queue.claim(
-                session,
-                agent_id,
-                rig_kind,
-                self.settings.lease_seconds,
-                postgres=not self.db.sqlite,
-            )
-            if claimed is None:
-                return None
-            fields = self._job_fields(session, claimed.study_id)
-            record = self.record_samples(claimed.record_id, session)
-            emit(
-                session,
-                "test.claimed",
-                claimed.study_id,
-                {"test_id": claimed.test_id, "agent_id": agent_id, "attempt": claimed.attempt},
-            )
-            job = {
-                "test_id": claimed.test_id,
-                "lease_token": claimed.lease_token,
-                "lease_seconds": self.settings.lease_seconds,
-                "lease_expires_at": claimed.lease_expires_at.isoformat(),
-                "study_id": claimed.study_id,
-                "case": fields["case"],
-                "mode": fields["mode"],
-                "rig_kind": rig_kind,
-                "params": claimed.params,
-                "record": record.header,
-                "scale": claimed.scale,
-                "rate_hz": fields["rate_hz"],
-                "seed": claimed.seed,
-                "options": dict(fields["options"]),
-                "generation": claimed.generation,
-                "candidate_index": claimed.candidate_index,
-                "record_index": claimed.record_index,
-                "attempt": claimed.attempt,
-            }
-        self.bus.notify()
+                conn.exec_driver_sql("SET LOCAL synchronous_commit TO OFF")
+            job = self._claim_in(conn, agent_id, user_id)
+        if job is not None:
+            self.bus.notify()
         return job
+
+    def _claim_in(
+        self, conn: Connection, agent_id: int, user_id: int | None
+    ) -> dict[str, Any] | None:
+        """The claim inside the caller's transaction; NotFound / NotYours change nothing."""
+        # the agent's heartbeat, its owner and rig kind in one statement (only its own agent
+        # for an agent token)
+        beat = {"aid": agent_id, "now": utcnow(), "uid": user_id}
+        agent = conn.execute(_AGENT_BEAT if user_id is None else _AGENT_BEAT_OWN, beat).first()
+        if agent is None:
+            if user_id is not None and self._agent_owner(conn, agent_id) is not None:
+                raise queue.NotYours(f"agent {agent_id} belongs to another token")
+            raise queue.NotFound(f"agent {agent_id} not found; register first")
+        rig_kind = agent.rig_kind
+        claimed = queue.claim(
+            conn,
+            agent_id,
+            rig_kind,
+            self.settings.lease_seconds,
+            postgres=not self.db.sqlite,
+        )
+        if claimed is None:
+            return None
+        fields = self._job_fields(conn, claimed.study_id)
+        record = self.record_samples(claimed.record_id)  # cached; records never change
+        emit(
+            conn,
+            "test.claimed",
+            claimed.study_id,
+            {"test_id": claimed.test_id, "agent_id": agent_id, "attempt": claimed.attempt},
+        )
+        return {
+            "test_id": claimed.test_id,
+            "lease_token": claimed.lease_token,
+            "lease_seconds": self.settings.lease_seconds,
+            "lease_expires_at": claimed.lease_expires_at.isoformat(),
+            "study_id": claimed.study_id,
+            "case": fields["case"],
+            "mode": fields["mode"],
+            "rig_kind": rig_kind,
+            "params": claimed.params,
+            "record": record.header,
+            "scale": claimed.scale,
+            "rate_hz": fields["rate_hz"],
+            "seed": claimed.seed,
+            "options": dict(fields["options"]),
+            "generation": claimed.generation,
+            "candidate_index": claimed.candidate_index,
+            "record_index": claimed.record_index,
+            "attempt": claimed.attempt,
+        }
+
+    @staticmethod
+    def _check_owner(
+        test: queue.LeaseHolder, owner: int | None, user_id: int | None, lease_token: str
+    ) -> None:
+        """Refuse an agent token acting on a test another agent token holds.
+
+        `owner` is the user id of the agent holding the test. A token that is no longer the
+        test's lease (the test was re-claimed by another agent after this one's lease expired)
+        answers 409 like any stale lease, so the old holder gives up its result instead of
+        retrying a 403 forever.
+        """
+        if user_id is None or owner in (None, user_id):
+            return
+        if test.lease_token != lease_token:
+            raise queue.LeaseError(
+                f"lease token is no longer current: test {test.id} was re-claimed"
+            )
+        raise queue.NotYours(f"test {test.id} is held by another agent")
 
     def _owned(
         self, session: Session, test: TestJob, user_id: int | None, lease_token: str
     ) -> None:
-        """Refuse an agent token acting on a test another agent token holds.
-
-        A token that is no longer the test's lease (the test was re-claimed by another agent
-        after this one's lease expired) answers 409 like any stale lease, so the old holder
-        gives up its result instead of retrying a 403 forever.
-        """
+        """`_check_owner` for an ORM test row (looks its agent's owner up)."""
         if user_id is None or test.agent_id is None:
             return
-        owner = self._agent_owner(session, test.agent_id)
-        if owner not in (None, user_id):
-            if test.lease_token != lease_token:
-                raise queue.LeaseError(
-                    f"lease token is no longer current: test {test.id} was re-claimed"
-                )
-            raise queue.NotYours(f"test {test.id} is held by another agent")
+        self._check_owner(test, self._agent_owner(session, test.agent_id), user_id, lease_token)
 
     def heartbeat(
         self, test_id: int, lease_token: str, user_id: int | None = None
@@ -829,8 +893,6 @@ class Engine:
 
     def verify_upload(self, meta: dict[str, Any], blob: bytes) -> Upload:
         """Check the checksum and the channels file and recompute the metrics (no DB)."""
-        import hashlib
-
         digest = hashlib.sha256(blob).hexdigest()
         claimed = meta.get("channels_sha256")
         if not claimed:
@@ -858,19 +920,16 @@ class Engine:
                 raise queue.BadResult(f"channels: {exc}") from exc
         return Upload(meta=meta, blob=blob, metrics=metrics, sha256=digest)
 
-    def _store_blob_early(self, test_id: int, upload: Upload) -> None:
+    def _store_blob_early(self, test_id: int, token: str, blob: bytes, digest: str) -> None:
         """Write the channels before the transaction when the lease looks current.
 
-        So the study lock is never held across the blob's fsync (with many agents, uploads of
-        one study queue on that lock). The transaction checks the lease again and finds the
-        blob already stored; a blob whose upload is then refused stays unreferenced on disk
-        (content-addressed, so it is harmless and never served).
+        So no row lock (and on SQLite not the database write lock) is held across the blob's
+        fsync. The transaction checks the lease again and finds the blob already stored; a
+        blob whose upload is then refused stays unreferenced on disk (content-addressed, so it
+        is harmless and never served).
         """
-        if upload.sha256 is None:
-            return
-        token = str(upload.meta.get("lease_token") or "")
-        with self.db.read_session() as session:
-            row = session.connection().execute(_TEST_LEASE, {"tid": test_id}).first()
+        with self.db.begin_read() as conn:
+            row = conn.execute(_TEST_LEASE, {"tid": test_id}).first()
         current = (
             row is not None
             and row.status in (queue.CLAIMED, queue.QUEUED)
@@ -878,10 +937,25 @@ class Engine:
             and secrets.compare_digest(row.lease_token, token)
         )
         if current:
-            self.blobs.put(upload.blob, upload.sha256, verified=True)
+            self.blobs.put(blob, digest, verified=True)
+
+    def submit_result(
+        self,
+        test_id: int,
+        meta: dict[str, Any],
+        blob: bytes,
+        user_id: int | None = None,
+        claim_next: int | None = None,
+    ) -> dict[str, Any]:
+        """`verify_upload` then `upload_result` (the API's path: one worker-thread hop)."""
+        return self.upload_result(test_id, self.verify_upload(meta, blob), user_id, claim_next)
 
     def upload_result(
-        self, test_id: int, upload: Upload, user_id: int | None = None
+        self,
+        test_id: int,
+        upload: Upload,
+        user_id: int | None = None,
+        claim_next: int | None = None,
     ) -> dict[str, Any]:
         """Accept a verified result once, then advance the study if the upload finished it.
 
@@ -891,18 +965,30 @@ class Engine:
         `tell`, the optimizer state and the next generation then commit together under the
         study lock. If the server dies in between, the next upload, the periodic recovery or
         the start-up reconciliation advances it (advancing is idempotent).
+
+        `claim_next` (an agent id): a newly accepted result also claims that agent's next job,
+        with `claim`'s rules, in the same transaction (or, when this upload completed the
+        generation, right after the study advanced); the answer then carries `next` (the job
+        or None). A duplicate never claims. A refused claim (another token's or an unknown
+        agent) leaves the accepted result as it is: `next` is None and `claim_error` says why.
         """
+        token = str(upload.meta.get("lease_token") or "")
         if upload.meta.get("status") == "interrupted":
             reason = str(upload.meta.get("reason") or "interrupted")
-            out = self.interrupted(test_id, str(upload.meta["lease_token"]), reason, user_id)
-            return {**out, "duplicate": False}
-        self._store_blob_early(test_id, upload)
-        with self.db.session() as session:
-            test = queue.get_test(session, test_id, for_update=True)
-            self._owned(session, test, user_id, str(upload.meta.get("lease_token") or ""))
+            out = {**self.interrupted(test_id, token, reason, user_id), "duplicate": False}
+            if claim_next is not None:
+                out.update(self._claim_after(claim_next, user_id))
+            return out
+        if upload.sha256 is not None:
+            self._store_blob_early(test_id, token, upload.blob, upload.sha256)
+        job: dict[str, Any] | None = None
+        claim_error: str | None = None
+        with self.db.begin() as conn:
+            test = queue.lock_for_result(conn, test_id)
+            self._check_owner(test, test.owner, user_id, token)
             verified = upload.sha256 is not None
-            accepted = queue.accept_result(
-                session,
+            duplicate = queue.accept_result(
+                conn,
                 test,
                 upload.meta,
                 upload.blob,
@@ -910,9 +996,9 @@ class Engine:
                 upload.metrics,
                 digest=upload.sha256,
             )
-            if not accepted.duplicate:
+            if not duplicate:
                 emit(
-                    session,
+                    conn,
                     "test.done",
                     test.study_id,
                     {
@@ -927,29 +1013,52 @@ class Engine:
                         "safety_events": list(upload.meta.get("safety_events") or [])[:20],
                     },
                 )
-            study_id = test.study_id
-            out = {
-                "test_id": test_id,
-                "status": test.status,
-                "duplicate": accepted.duplicate,
-                "channels_sha256": test.result_sha256,
-            }
-        self._reconcile_if_due(study_id)  # also on a duplicate: the first may have died here
+                if claim_next is not None:
+                    try:
+                        job = self._claim_in(conn, claim_next, user_id)
+                    except queue.QueueError as exc:  # it changed nothing
+                        claim_error = str(exc)
+            # SQLite serialises writers, so this transaction sees every other finished test
+            # and can tell whether the generation is complete; PostgreSQL looks after commit
+            due = self._due(conn, test.study_id) if self.db.sqlite else None
+        out: dict[str, Any] = {
+            "test_id": test_id,
+            "status": queue.DONE,
+            "duplicate": duplicate,
+            "channels_sha256": test.result_sha256 if duplicate else upload.sha256,
+        }
+        # also on a duplicate: the first may have died before advancing
+        advanced = due is not False and self._reconcile_if_due(test.study_id)
         self.bus.notify()
+        if claim_next is not None:
+            if job is None and claim_error is None and advanced and not duplicate:
+                return {**out, **self._claim_after(claim_next, user_id)}  # the new generation
+            out["next"] = job
+            if claim_error is not None:
+                out["claim_error"] = claim_error
         return out
 
+    def _claim_after(self, agent_id: int, user_id: int | None) -> dict[str, Any]:
+        """`claim` for an upload that asked for its next job: {"next"} (+ "claim_error")."""
+        try:
+            return {"next": self.claim(agent_id, user_id)}
+        except queue.QueueError as exc:
+            return {"next": None, "claim_error": str(exc)}
+
+    @staticmethod
+    def _due(conn: Connection, study_id: int) -> bool:
+        """Whether the study's generation is complete or it is settling (pausing / stopping)."""
+        row = conn.execute(_STUDY_DUE, {"sid": study_id}).first()
+        return row is not None and (
+            row.status in ("pausing", "stopping")
+            or (row.status in ("running", "paused") and not row.unfinished)
+        )
+
     def _reconcile_if_due(self, study_id: int) -> bool:
-        """Reconcile the study (under its lock) if its generation is complete or it is
-        settling (pausing / stopping); a cheap read otherwise. True if it reconciled."""
-        with self.db.read_session() as session:
-            row = session.connection().execute(_STUDY_STATE, {"sid": study_id}).first()
-            due = row is not None and (
-                row.status in ("pausing", "stopping")
-                or (
-                    row.status in ("running", "paused")
-                    and _generation_done(session, study_id, row.generation)
-                )
-            )
+        """Reconcile the study (under its lock) if it is `_due`; one cheap read otherwise.
+        True if it reconciled."""
+        with self.db.begin_read() as conn:
+            due = self._due(conn, study_id)
         if due:
             self.reconcile(study_id)
         return due

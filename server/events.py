@@ -16,7 +16,7 @@ import time
 from collections.abc import AsyncIterator
 from typing import Any
 
-from sqlalchemy import insert, select
+from sqlalchemy import Connection, insert, select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -27,13 +27,17 @@ _INSERT_EVENT = insert(Event.__table__)  # prebuilt Core INSERT: on every claim 
 
 
 def emit(
-    session: Session, kind: str, study_id: int | None = None, payload: dict[str, Any] | None = None
+    session: Session | Connection,
+    kind: str,
+    study_id: int | None = None,
+    payload: dict[str, Any] | None = None,
 ) -> None:
     """Append one event to the log (committed with the caller's transaction).
 
     One INSERT statement, not a unit-of-work object: it is on every claim and upload.
     """
-    session.connection().execute(
+    conn = session if isinstance(session, Connection) else session.connection()
+    conn.execute(
         _INSERT_EVENT,
         {"time": utcnow(), "study_id": study_id, "kind": kind, "payload": payload or {}},
     )

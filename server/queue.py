@@ -9,9 +9,10 @@ Delivery is at least once, accounting exactly once:
   Only tests of the agent's rig kind whose study is `running` are handed out.
 - Each claim issues a fresh random lease token and an expiry (`lease_seconds` from now, server
   UTC clock). `heartbeat` extends it only for the current token.
-- A result is accepted once, only with the current token (`accept_result`); the same upload
-  again (same token, same sha256) is answered as a success without a second copy; any other
-  token is stale (`LeaseError`, HTTP 409).
+- A result is accepted once, only with the current token (`accept_result`, on the test row
+  read by `lock_for_result` under its row lock); the same upload again (same token, same
+  sha256) is answered as a success without a second copy; any other token is stale
+  (`LeaseError`, HTTP 409).
 - `recover_expired` puts tests whose lease ran out back in the queue (the attempt counter was
   raised at claim time); a test that has used `max_attempts` claims becomes `failed` and the
   engine scores its candidate as infeasible ("no measurement", see server.engine).
@@ -20,8 +21,8 @@ Delivery is at least once, accounting exactly once:
   deliver its result (its token is still the current one), or revive the lease with a heartbeat
   while the study runs. Once re-claimed, the old token is stale: 409.
 
-These functions work on a caller's Session and never commit; server.engine wraps them in one
-transaction together with the study bookkeeping.
+These functions work on a caller's Session or (hot paths) Core Connection and never commit;
+server.engine wraps them in one transaction together with the study bookkeeping.
 """
 
 from __future__ import annotations
@@ -30,9 +31,9 @@ import hashlib
 import secrets
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, Protocol
 
-from sqlalchemy import bindparam, insert, select, update
+from sqlalchemy import Connection, Row, bindparam, insert, select, update
 from sqlalchemy.orm import Session
 
 from server.models import Agent, Result, Study, TestJob, utcnow
@@ -131,11 +132,41 @@ def _claim_statement(postgres: bool) -> Any:
 
 
 _CLAIM = {False: _claim_statement(False), True: _claim_statement(True)}
-_INSERT_RESULT = insert(Result.__table__)
+_TESTS, _AGENTS, _RESULTS = TestJob.__table__, Agent.__table__, Result.__table__
+_INSERT_RESULT = insert(_RESULTS)
+# The upload's row read: the test under its row lock (PostgreSQL FOR UPDATE OF tests; SQLite's
+# BEGIN IMMEDIATE already holds the write lock) with the user id of its holder's agent.
+_LOCK_FOR_RESULT = (
+    select(
+        _TESTS.c.id,
+        _TESTS.c.study_id,
+        _TESTS.c.status,
+        _TESTS.c.lease_token,
+        _TESTS.c.agent_id,
+        _TESTS.c.generation,
+        _TESTS.c.candidate_index,
+        _TESTS.c.result_sha256,
+        _AGENTS.c.user_id.label("owner"),
+    )
+    .select_from(_TESTS.outerjoin(_AGENTS, _AGENTS.c.id == _TESTS.c.agent_id))
+    .where(_TESTS.c.id == bindparam("tid"))
+    .with_for_update(of=_TESTS)
+)
+_PRIOR_TOKEN = select(_RESULTS.c.lease_token).where(_RESULTS.c.test_id == bindparam("tid"))
+_MARK_DONE = (
+    update(_TESTS)
+    .where(_TESTS.c.id == bindparam("tid"))
+    .values(
+        status=DONE,
+        result_sha256=bindparam("sha"),
+        finished_at=bindparam("now"),
+        lease_expires_at=None,
+    )
+)
 
 
 def claim(
-    session: Session, agent_id: int, rig_kind: str, lease_seconds: float, postgres: bool
+    conn: Connection, agent_id: int, rig_kind: str, lease_seconds: float, postgres: bool
 ) -> Claimed | None:
     """Atomically claim the oldest queued test of `rig_kind` in a running study (or None).
 
@@ -144,20 +175,8 @@ def claim(
     now = utcnow()
     token = secrets.token_urlsafe(24)
     expires = now + timedelta(seconds=lease_seconds)
-    row = (
-        session.connection()
-        .execute(
-            _CLAIM[postgres],
-            {
-                "kind": rig_kind,
-                "agent": agent_id,
-                "token": token,
-                "expires": expires,
-                "now": now,
-            },
-        )
-        .first()
-    )
+    params = {"kind": rig_kind, "agent": agent_id, "token": token, "expires": expires, "now": now}
+    row = conn.execute(_CLAIM[postgres], params).first()
     if row is None:
         return None
     return Claimed(
@@ -187,7 +206,15 @@ def get_test(session: Session, test_id: int, for_update: bool = False) -> TestJo
     return test
 
 
-def _check_lease(test: TestJob, lease_token: str, allow_requeued: bool = False) -> None:
+class LeaseHolder(Protocol):
+    """What a lease check reads of a test: an ORM TestJob or a `lock_for_result` row."""
+
+    id: int
+    status: str
+    lease_token: str | None
+
+
+def _check_lease(test: LeaseHolder, lease_token: str, allow_requeued: bool = False) -> None:
     ok_status = test.status == CLAIMED or (allow_requeued and test.status == QUEUED)
     if not ok_status or test.lease_token is None:
         raise LeaseError(
@@ -235,42 +262,47 @@ def release(test: TestJob, lease_token: str, *, refund_attempt: bool, cancel: bo
         test.attempts = max(0, test.attempts - 1)
 
 
-@dataclass(frozen=True)
-class Accepted:
-    """Outcome of a result upload."""
+def lock_for_result(conn: Connection, test_id: int) -> Row[Any]:
+    """The test row for a result upload, under its row lock (one Core statement), or NotFound.
 
-    test: TestJob
-    duplicate: bool
+    Fields: id, study_id, status, lease_token, agent_id, generation, candidate_index,
+    result_sha256 and `owner` (the user id of the agent holding it, None if none).
+    """
+    row = conn.execute(_LOCK_FOR_RESULT, {"tid": test_id}).first()
+    if row is None:
+        raise NotFound(f"test {test_id} not found")
+    return row
 
 
 def accept_result(
-    session: Session,
-    test: TestJob,
+    conn: Connection,
+    test: Row[Any],
     meta: dict[str, Any],
     blob: bytes,
     store_blob: Any,
     metrics: dict[str, Any],
     digest: str | None = None,
-) -> Accepted:
-    """Record the result of `test` (held with meta["lease_token"]), exactly once.
+) -> bool:
+    """Record the result of `test` (a `lock_for_result` row, held with meta["lease_token"])
+    exactly once; True if it was already there (an identical repeat: nothing written).
 
     `store_blob(bytes, sha256) -> sha256` writes the channels; `metrics` are the server's own,
     recomputed from the channels; `digest` is the blob's sha256 when the caller already
-    computed it from these very bytes.
+    computed it from these very bytes. Prebuilt Core statements only (hot path).
     """
     token = str(meta.get("lease_token") or "")
     digest = digest or hashlib.sha256(blob).hexdigest()
     if test.status == DONE:
-        prior = session.execute(select(Result).where(Result.test_id == test.id)).scalar_one()
-        if prior.lease_token == token and test.result_sha256 == digest:
-            return Accepted(test=test, duplicate=True)
+        prior = conn.execute(_PRIOR_TOKEN, {"tid": test.id}).scalar_one()
+        if prior == token and test.result_sha256 == digest:
+            return True
         raise LeaseError(
             f"test {test.id} already has a result (from another lease or with different channels)"
         )
     _check_lease(test, token, allow_requeued=True)
     sha = store_blob(blob, digest)
     now = utcnow()
-    session.connection().execute(  # one prebuilt Core INSERT (hot path): no ORM object
+    conn.execute(
         _INSERT_RESULT,
         {
             "test_id": test.id,
@@ -287,11 +319,8 @@ def accept_result(
             "created_at": now,
         },
     )
-    test.status = DONE
-    test.result_sha256 = sha
-    test.finished_at = now
-    test.lease_expires_at = None
-    return Accepted(test=test, duplicate=False)
+    conn.execute(_MARK_DONE, {"tid": test.id, "sha": sha, "now": now})
+    return False
 
 
 def expired_study_ids(session: Session, now: datetime | None = None) -> list[int]:

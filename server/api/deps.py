@@ -6,7 +6,7 @@ import hashlib
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
@@ -14,6 +14,7 @@ from fastapi import Depends, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from server.auth import Principal, allows, authenticate
 from server.blobs import BlobStore
@@ -102,9 +103,14 @@ class AppState:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def get_state(request: Request) -> AppState:
-    """The AppState of the app serving this request."""
+async def get_state(request: Request) -> AppState:
+    """The AppState of the app serving this request (async: no worker-thread hop)."""
     return request.app.state.rtho
+
+
+def _lookup(state: AppState, token: str) -> Principal | None:
+    with state.db.read_session() as session:
+        return authenticate(session, token)
 
 
 def _token_of(request: Request) -> str | None:
@@ -117,10 +123,13 @@ def _token_of(request: Request) -> str | None:
     return None
 
 
-def require(role: str) -> Callable[..., Principal]:
+def require(role: str) -> Callable[..., Awaitable[Principal]]:
     """Dependency: an authenticated caller allowed to act as `role` (401 / 403 / 429)."""
 
-    def dependency(request: Request, state: Annotated[AppState, Depends(get_state)]) -> Principal:
+    async def dependency(
+        request: Request, state: Annotated[AppState, Depends(get_state)]
+    ) -> Principal:
+        # async: a cached token costs no worker-thread hop; a lookup runs in the thread pool
         token = _token_of(request)
         if not token:
             raise HTTPException(
@@ -130,8 +139,7 @@ def require(role: str) -> Callable[..., Principal]:
             )
         principal = state.auth_cache.get(token)
         if principal is None:
-            with state.db.read_session() as session:
-                principal = authenticate(session, token)
+            principal = await run_in_threadpool(_lookup, state, token)
             if principal is not None:
                 state.auth_cache.put(token, principal)
         if principal is None:

@@ -6,12 +6,22 @@ import json
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile
-from fastapi.responses import PlainTextResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, Field, ValidationError
 from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
 
 from rtho.channels import Channels
-from server.api.deps import AgentPrincipal, AppState, DbId, State, Viewer, field_error
+from server.api.deps import (
+    MAX_ID,
+    AgentPrincipal,
+    AppState,
+    DbId,
+    State,
+    Viewer,
+    field_error,
+    validation_error,
+)
 from server.client import ResultMeta
 from server.engine import json_safe
 from server.models import Result, TestJob
@@ -128,27 +138,40 @@ def interrupted(
     return state.engine.interrupted(test_id, body.lease_token, body.reason, principal.user_id)
 
 
-@router.post("/{test_id}/result")
+@router.post("/{test_id}/result", response_model=None)
 async def result(
     test_id: DbId,
     meta: Annotated[str, Form(description="ResultMeta as JSON")],
     channels: Annotated[UploadFile, File(description="Channels NPZ")],
     principal: AgentPrincipal,
     state: State,
-) -> dict[str, Any]:
-    """Upload a result: checksum verified, metrics recomputed, accepted once per lease."""
-    from starlette.concurrency import run_in_threadpool
+    claim_next: Annotated[
+        int | None,
+        Query(
+            ge=1, le=MAX_ID, description="an agent id: a newly accepted result claims its next job"
+        ),
+    ] = None,
+) -> JSONResponse:
+    """Upload a result: checksum verified, metrics recomputed, accepted once per lease.
 
+    With `claim_next=<agent id>` the answer also carries `next`: that agent's next job (the
+    claim endpoint's payload and rules) or null, so one round trip delivers a result and
+    hands out the next test. A duplicate upload never claims.
+    """
     try:
         parsed = ResultMeta.model_validate(json.loads(meta))
     except json.JSONDecodeError as exc:
         raise field_error(["body", "meta"], f"meta is not valid JSON: {exc}") from exc
     except ValidationError as exc:
-        from server.api.deps import (
-            validation_error,
-        )
-
         raise validation_error(exc, ("body", "meta")) from exc
     blob = await channels.read()
-    upload = await run_in_threadpool(state.engine.verify_upload, parsed.model_dump(), blob)
-    return await run_in_threadpool(state.engine.upload_result, test_id, upload, principal.user_id)
+    out = await run_in_threadpool(
+        state.engine.submit_result,
+        test_id,
+        parsed.model_dump(),
+        blob,
+        principal.user_id,
+        claim_next,
+    )
+    # already JSON-safe (plain floats and strings): skip FastAPI's per-element jsonable_encoder
+    return JSONResponse(out)

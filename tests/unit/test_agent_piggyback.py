@@ -1,0 +1,168 @@
+"""The agent's piggybacked claim (`claim_next` on a result upload) against a fake server.
+
+Only the outbox's last result asks for the next job; a job in the answer runs without a claim
+request; an answer without one sends the agent back to claiming; a job it got while shutting
+down is given back (reported interrupted), never left to its lease expiry.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from rig_agent.agent import Agent, Backoff
+from rig_agent.config import AgentConfig
+from rtho.channels import Channels
+from server.client import RthoClient
+
+Handler = Callable[[httpx.Request], httpx.Response]
+
+
+def _agent(tmp_path: Path, handler: Handler, **kwargs: Any) -> Agent:
+    cfg = AgentConfig(
+        server="http://rtho.test", token="t", rig_kind="numerical", name="unit", data_dir=tmp_path
+    )
+    agent = Agent(cfg, rig_factory=lambda _: None, **kwargs)  # numerical: no rig, no warm-up
+    agent.client.close()
+    agent.client = RthoClient(cfg.server, token="t", transport=httpx.MockTransport(handler))
+    return agent
+
+
+def _npz() -> bytes:
+    ch = Channels(dt=0.01)
+    ch.add("t", np.arange(4) * 0.01, "s")
+    return ch.to_npz_bytes()
+
+
+def _job(test_id: int) -> dict[str, Any]:
+    """A claimed job of the two-story numerical case on a short record (fast to run)."""
+    t = np.arange(64) * 0.01
+    return {
+        "test_id": test_id,
+        "lease_token": f"lease-{test_id}",
+        "lease_seconds": 30.0,
+        "study_id": 1,
+        "case": "two-story",
+        "mode": "numerical",
+        "rig_kind": "numerical",
+        "params": {"cb": 61.4},
+        "record": {
+            "id": "r",
+            "name": "r",
+            "dt": 0.01,
+            "acceleration": (0.5 * np.sin(2 * np.pi * 2.0 * t)).tolist(),
+        },
+        "scale": 1.0,
+        "rate_hz": 256,
+        "seed": test_id,
+    }
+
+
+def _claim_next(request: httpx.Request) -> str | None:
+    return request.url.params.get("claim_next")
+
+
+def test_only_the_last_pending_result_asks_for_the_next_job(tmp_path: Path) -> None:
+    asked: dict[str, str | None] = {}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        asked[request.url.path] = _claim_next(request)
+        return httpx.Response(200, json={"duplicate": False, "next": None})
+
+    agent = _agent(tmp_path, handler)
+    agent.agent_id = 4
+    agent.outbox.put_result(7, "lease-7", {"status": "completed"}, _npz())
+    agent.outbox.put_result(8, "lease-8", {"status": "completed"}, _npz())
+    assert agent.flush_outbox() is True
+    assert asked == {"/api/tests/7/result": None, "/api/tests/8/result": "4"}
+    # shutting down: no next job is asked for
+    agent.shutdown.set()
+    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, _npz())
+    assert agent.flush_outbox() is True
+    assert asked["/api/tests/9/result"] is None
+
+
+def test_the_job_in_the_answer_runs_without_a_claim(tmp_path: Path) -> None:
+    calls: list[tuple[str, str | None]] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        path = request.url.path
+        calls.append((path, _claim_next(request)))
+        if path == "/api/agents/register":
+            return httpx.Response(200, json={"agent_id": 4})
+        if path == "/api/agents/4/claim":
+            return httpx.Response(200, json=_job(9))
+        if path == "/api/tests/9/result":
+            meta = json.loads(dict(_form(request))["meta"])
+            assert meta["lease_token"] == "lease-9"
+            return httpx.Response(200, json={"duplicate": False, "next": _job(10)})
+        return httpx.Response(200, json={"duplicate": False})
+
+    agent = _agent(tmp_path, handler, max_tests=2)
+    assert agent.run() == 0
+    assert agent.tests_run == 2
+    assert [c for c in calls if c[0] != "/api/tests/9/heartbeat"] == [
+        ("/api/agents/register", None),
+        ("/api/agents/4/claim", None),  # the only claim request
+        ("/api/tests/9/result", "4"),  # delivers 9, claims 10
+        ("/api/tests/10/result", None),  # the last test (--max-tests): nothing more to claim
+    ]
+    assert agent.outbox.pending() == []
+
+
+def test_no_job_in_the_answer_goes_back_to_claiming(tmp_path: Path) -> None:
+    paths: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        paths.append(request.url.path)
+        if request.url.path == "/api/agents/register":
+            return httpx.Response(200, json={"agent_id": 4})
+        if request.url.path == "/api/agents/4/claim":
+            return httpx.Response(204)
+        return httpx.Response(200, json={"duplicate": True, "next": None})
+
+    agent = _agent(tmp_path, handler, exit_when_idle_s=0.3)
+    agent.idle_backoff = Backoff(base_s=0.05, max_s=0.1)
+    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, _npz())
+    assert agent.run() == 0
+    assert paths[:3] == ["/api/agents/register", "/api/tests/9/result", "/api/agents/4/claim"]
+
+
+def test_a_job_got_while_shutting_down_is_given_back(tmp_path: Path) -> None:
+    calls: list[str] = []
+    agent: Agent
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.url.path)
+        if request.url.path == "/api/agents/register":
+            return httpx.Response(200, json={"agent_id": 4})
+        if request.url.path == "/api/tests/9/result":
+            agent.shutdown.set()  # SIGTERM arrives while the upload is in flight
+            return httpx.Response(200, json={"duplicate": False, "next": _job(10)})
+        if request.url.path == "/api/tests/10/interrupted":
+            body = json.loads(request.content)
+            assert body["lease_token"] == "lease-10" and "not started" in body["reason"]
+            return httpx.Response(200, json={"test_id": 10, "status": "queued"})
+        return httpx.Response(500)
+
+    agent = _agent(tmp_path, handler)
+    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, _npz())
+    assert agent.run() == 0
+    assert calls == ["/api/agents/register", "/api/tests/9/result", "/api/tests/10/interrupted"]
+    assert agent.tests_run == 0 and agent.outbox.pending() == []
+
+
+def _form(request: httpx.Request) -> list[tuple[str, str]]:
+    """The text fields of a multipart request (enough for `meta`)."""
+    boundary = request.headers["content-type"].split("boundary=")[1].encode()
+    out: list[tuple[str, str]] = []
+    for part in request.content.split(b"--" + boundary):
+        head, _, body = part.partition(b"\r\n\r\n")
+        if b'name="meta"' in head:
+            out.append(("meta", body.rstrip(b"\r\n").decode()))
+    return out

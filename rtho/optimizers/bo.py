@@ -41,9 +41,25 @@ their maximum, estimated by Monte Carlo over `composite_samples` fixed standard 
 functions"). The plain objective GP is still fitted (for the kriging believer's bookkeeping and
 when components are missing, which falls back to plain EI).
 
+Noisy tests (`noise_aware`, default False; ours, the plug-in rules of Picheny et al. 2013, "A
+benchmark of kriging-based infill criteria for noisy optimization"): a simulated or real RTHS
+test scatters from test to test (case 2 about 1.3 % of its objective as a standard deviation), and
+the plain rules then chase lucky draws. With `noise_aware` (i) EI uses the posterior of the
+objective itself, the predictive standard deviation without the fitted white noise, so that it
+vanishes where the design is known rather than staying at the noise floor; (ii) the incumbent
+that EI improves on is the lowest posterior mean at a measured-feasible design instead of the
+lowest single measurement; and (iii) `best`, the design the study reports (and the trust
+region's centre), is that design: the measured-feasible design of lowest posterior mean under the
+GP fitted on every observation (composite: the largest of the component means), not the one
+that happened to measure lowest.
+
 The initial design is a seeded Latin hypercube (scipy.stats.qmc) of `n_initial` points (default
 2d + 2: 4 for one variable, 6 for two; ours), asked as one batch; `initial_points` replace its
-first points (a model-informed start, e.g. from an OPT-SIM optimum).
+first points (a model-informed start, e.g. from an OPT-SIM optimum). With `local_start` (default
+False; needs `initial_points`) the study spends its tests on the model's error around the
+model's answer: the rest of the initial design is a Latin hypercube in the trust region of
+half-width `local_length` around the first initial point, and the study begins in the local
+phase there (the global phase is skipped: the model already searched the whole domain).
 
 Two phases and the stop rules, checked after each `tell()`:
 
@@ -135,6 +151,8 @@ class BOSettings(BaseModel):
     log_variables: list[str] = Field(default_factory=list)
     composite: bool = False
     composite_samples: int = Field(default=128, ge=8, le=4096)
+    noise_aware: bool = False
+    local_start: bool = False
 
 
 def make_kernel(dim: int, noise_level_max: float = 1e-2) -> Kernel:
@@ -171,6 +189,16 @@ def refit_fixed(
         warnings.simplefilter("ignore", ConvergenceWarning)
         out.fit(x, y)
     return out
+
+
+def latent_sd(gp: GaussianProcessRegressor, sd: np.ndarray) -> np.ndarray:
+    """The posterior sd of the objective itself: `sd` (a new test's) less the fitted white noise."""
+    kernel = gp.kernel_
+    if not isinstance(getattr(kernel, "k2", None), WhiteKernel):
+        return sd
+    scale = float(getattr(gp, "_y_train_std", 1.0))  # normalize_y: targets were divided by it
+    noise = float(kernel.k2.noise_level) * scale**2
+    return np.sqrt(np.maximum(sd**2 - noise, 0.0))
 
 
 def expected_improvement(mu: np.ndarray, sigma: np.ndarray, best: float) -> np.ndarray:
@@ -226,7 +254,13 @@ class BayesianOptimizer(Optimizer):
                 f"initial_points: {len(starts)} points exceed max_evaluations {cfg.max_evaluations}"
             )
         n_init = min(max(n_init, len(starts)), cfg.max_evaluations)
+        if cfg.local_start and not (starts and cfg.local_length > 0.0):
+            raise ValueError("local_start: needs initial_points and local_length > 0")
         design = qmc.LatinHypercube(d=self.dim, rng=self.rng).random(n_init)
+        if cfg.local_start:  # the trust region around the first start, clipped to the cube
+            lo = np.clip(np.asarray(starts[0]) - cfg.local_length, 0.0, 1.0)
+            hi = np.clip(np.asarray(starts[0]) + cfg.local_length, 0.0, 1.0)
+            design = lo + (hi - lo) * design
         if starts:
             design[: len(starts)] = np.asarray(starts, dtype=float)
         self.pending: list[list[float]] = design.tolist()
@@ -234,7 +268,7 @@ class BayesianOptimizer(Optimizer):
         self.evaluations: list[Evaluation] = []
         self.low_count = 0
         self.last_acquisition: float | None = None
-        self.phase = "global"
+        self.phase = "local" if cfg.local_start else "global"
         self.tr_length = cfg.local_length
         self.fail_count = 0
 
@@ -256,9 +290,11 @@ class BayesianOptimizer(Optimizer):
         self.x_obs.extend(self.pending)
         self.evaluations.extend(evaluations)
         self._record(evaluations)
+        if self.cfg.noise_aware:
+            self.best = self._recommend() or self.best
         self.iteration += 1
         self.pending = []
-        if self.phase == "local":
+        if self.phase == "local" and before is not None:  # (not after a local start's design)
             if self._improved(before):
                 self.fail_count = 0
                 self.tr_length = min(
@@ -312,6 +348,9 @@ class BayesianOptimizer(Optimizer):
                     return []
                 self.phase = "local"
                 self.tr_length = self.cfg.local_length
+                continue
+            if not self._has_feasible():  # a local start with no feasible design: search all
+                self.phase = "global"
                 continue
             if self.tr_length < self.cfg.local_min_length:
                 self.stop_reason = "ei_below_tolerance"
@@ -414,6 +453,8 @@ class BayesianOptimizer(Optimizer):
             gp_g = fit_gp(x_g, y_g, self._gp_seed(1), self.cfg.noise_level_max)
 
         best = float(obj[feas].min()) if feas.any() else None
+        if best is not None and self.cfg.noise_aware:
+            best = float(self._posterior_mean(gp_f, gps_c, x[feas]).min())
         scale: float | None = None
         if best is not None:
             scale = abs(best) if best != 0.0 else float(np.std(y_f)) or 1.0
@@ -434,12 +475,13 @@ class BayesianOptimizer(Optimizer):
                 if best is None:
                     return pof
                 if gps_c and eps is not None:
-                    pred = [gp.predict(z, return_std=True) for gp in gps_c]
-                    mu_c = np.column_stack([m for m, _ in pred])
-                    sd_c = np.maximum(np.column_stack([sd for _, sd in pred]), 1e-12)
+                    pred = [(gp, *gp.predict(z, return_std=True)) for gp in gps_c]
+                    mu_c = np.column_stack([m for _, m, _ in pred])
+                    sd_c = np.column_stack([self._sd(gp, sd) for gp, _, sd in pred])
+                    sd_c = np.maximum(sd_c, 1e-12)
                     return composite_expected_improvement(mu_c, sd_c, best, eps) * pof
                 mu, sd = gp_f.predict(z, return_std=True)
-                return expected_improvement(mu, sd, best) * pof
+                return expected_improvement(mu, self._sd(gp_f, sd), best) * pof
 
             z_best, a_best = self._maximise(acquisition, lo, hi)
             if k == 0:
@@ -469,6 +511,32 @@ class BayesianOptimizer(Optimizer):
                 if believed_feasible:
                     best = float(mu_new[0]) if best is None else min(best, float(mu_new[0]))
         return points, float(first_acq), scale
+
+    def _sd(self, gp: GaussianProcessRegressor, sd: np.ndarray) -> np.ndarray:
+        """The sd that EI uses: the objective's (`noise_aware`) or a new test's."""
+        return latent_sd(gp, sd) if self.cfg.noise_aware else sd
+
+    @staticmethod
+    def _posterior_mean(
+        gp_f: GaussianProcessRegressor, gps_c: list[GaussianProcessRegressor], z: np.ndarray
+    ) -> np.ndarray:
+        """Posterior mean of the objective at z (composite: the largest component mean)."""
+        if gps_c:
+            return np.max(np.column_stack([gp.predict(z) for gp in gps_c]), axis=1)
+        return gp_f.predict(z)
+
+    def _recommend(self) -> Evaluation | None:
+        """`noise_aware`: the measured-feasible design of lowest posterior mean (all data)."""
+        x = np.asarray(self.x_obs, dtype=float)
+        obj = np.array([ev.objective for ev in self.evaluations], dtype=float)
+        finite = np.isfinite(obj) & (np.abs(obj) < SENTINEL_OBJECTIVE)
+        feas = finite & np.array([ev.feasible for ev in self.evaluations], dtype=bool)
+        if finite.sum() < 2 or not feas.any():
+            return None
+        evals = [ev for ev, k in zip(self.evaluations, finite, strict=True) if k]
+        gp_f = fit_gp(x[finite], obj[finite], self._gp_seed(3), self.cfg.noise_level_max)
+        mu = self._posterior_mean(gp_f, self._component_gps(x[finite], evals), x[feas])
+        return [ev for ev, k in zip(self.evaluations, feas, strict=True) if k][int(np.argmin(mu))]
 
     def _component_gps(
         self, x_f: np.ndarray, evals: list[Evaluation]

@@ -35,7 +35,12 @@ BENCHES: dict[str, tuple[list[str], list[str], float]] = {
     "overhead": ([], ["--quick"], 0.24),
     "campaign": ([], ["--quick"], 0.40),
     "memory": ([], ["--quick"], 0.09),
-    "tests_until_stop": (["--quick"], ["--quick", "--seeds", "2"], 0.05),
+    # quick forms: 4 RTHS tests per design for the mean objective (its own cached reference)
+    "tests_until_stop": (
+        ["--quick", "--repeats", "4"],
+        ["--quick", "--seeds", "2", "--repeats", "4"],
+        0.05,
+    ),
 }
 MIN_CHILD_S = 30.0
 

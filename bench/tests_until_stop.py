@@ -19,8 +19,11 @@ Methods (settings are in `METHODS` / `BO_SETTINGS` and written to the JSON):
 Evaluation (`--mode`, default "rths", the mode whose figures the README reports): "rths" runs
 every test of every study as a simulated RTHS test, the same request as `rtho simulate --mode
 rths` and `rtho optimize` (`rtho.rths.loop.run_test`, mode rths, rig sim-shake-table for case 1
-and sim-actuator-mr for case 2, the spec's RTHS options, sensor noise and plant perturbations
-from the per-test seed); the optimizers see only these measurements and stop by their own rules.
+and sim-actuator-mr for case 2, the spec's RTHS options plus `perturb_plant` (RTHS_OPTIONS: the
+rig varies from test to test, as a lab's does; why, in its comment), sensor noise and plant
+perturbations from the per-test seed); the optimizers see only these measurements and stop by
+their own rules, BO with its `noise_aware` rules and seeded BO with `local_start`
+(BO_RTHS_SETTINGS, BO_SEEDED_RTHS_SETTINGS).
 "numerical" runs every test on the OPT-SIM models (case 1: `rtho.numerical`, the exact linear
 model; case 2: `run_test` in numerical mode, the ideal transfer system with the MR damper).
 "auto" picks rths when `rtho.rths.loop.run_test` exists.
@@ -34,10 +37,14 @@ plant (case 2 under clipped-optimal control: −5 … +12 % over the design spac
 study picked; the study's own measured objective is kept as `measured_objective`. Seeded BO
 starts at the numerical grid optimum (the OPT-SIM answer).
 
-In rths mode the answer is also judged against the objective the study measured: re-tested by one
-simulated RTHS test at seed 0 and compared with the best feasible design of the same dense grid
-tested by simulated RTHS (`reference_optimum_<case>_rths.json`; grid test i has seed i). That is
-"the optimum of the same objective"; the two differ where the plant differs from the model.
+In rths mode the answer is also judged against the objective the study measured: the RTHS
+objective of a design is the mean of `RTHS_REPEATS` simulated RTHS tests (seeds 0 … R-1 for every
+design), and the answer's is compared with the best feasible design of the same dense grid under
+the same mean (`reference_optimum_<case>_rths.json`). That is "the optimum of the same
+objective"; the two differ where the plant differs from the model. One test per design would not
+do: a test scatters about as much as the tolerance, so the grid's minimum would be a lucky draw
+that re-testing the very same design misses; `repeatability` (20 single tests of the RTHS grid's
+best design, in `rths_optimum`) measures that scatter.
 
 Cheap but honest: processed records are cached; a numerical test is evaluated once per design
 (the model is deterministic); a simulated RTHS test is reused only for the same design, record and
@@ -129,6 +136,27 @@ BO_SETTINGS: dict[str, dict[str, Any]] = {
         "composite": True,
     },
 }
+#: rths mode: a test scatters (see RTHS_OPTIONS), so BO uses its noise-aware rules (EI on the
+#: objective's own posterior, the lowest posterior mean as incumbent and as the reported design)
+BO_RTHS_SETTINGS: dict[str, Any] = {"noise_aware": True}
+#: rths mode, seeded BO on case 2: the tests go to the model's error around the model's answer
+#: (the optimizer's `local_start`: the OPT-SIM optimum and 2 d = 4 more points in the trust region
+#: around it, then the trust-region phase), not to a global search the model has already done;
+#: local EI tolerance 1e-3 and a trust region ending at 2.5 % of the range (ours; 0.0125: 17.5
+#: tests, 8/10 within 1 % of the RTHS grid; 0.025: 16.5, 9/10). Case 1 keeps the plain seeded
+#: rules: its model is the rig's within 0.3 % (the seed optimum re-tested), and a local start
+#: there spent 6.5 tests (3-10) for 19/20 within 1 % of the RTHS grid; the model's answer
+#: gives 20/20 in 2 (2-8).
+BO_SEEDED_RTHS_SETTINGS: dict[str, dict[str, Any]] = {
+    "two-story": {},
+    "five-story-mr": {
+        "local_start": True,
+        "n_initial": 5,
+        "local_ei_tolerance": 1e-3,
+        "x_tolerance": 1e-3,
+        "local_min_length": 0.025,
+    },
+}
 #: seeded BO (overrides on top of BO_SETTINGS; initial_points is added per run): the OPT-SIM
 #: optimum is the one initial point, and a proposal within 3 % of the range of a tested design
 #: counts as low (re-testing so close adds nothing but noise in RTHS; ours): it ends the global
@@ -165,6 +193,21 @@ MODEL_SOURCES = (
 )
 
 
+#: rths mode: every simulated RTHS test also perturbs the plant (`perturb_plant`: actuator or
+#: table parameters drawn from the RTHS benchmark's relative 1-sigma, from the per-test seed), as
+#: a lab's rig differs slightly from test to test. Without it a simulated test is deterministic
+#: (sensor noise rarely changes a result: case 2, median sd over 11 designs 0.12 %), and
+#: case 2 is not a smooth function of the design: the clipped-optimal law and the actuator
+#: close a relay loop that limit-cycles at about 28 Hz (+-25 kN), and the peak acceleration
+#: takes that cycle's phase at the peak instant, a +-2 % jitter from one design to the next that
+#: the actuator's RK4 substep changes point by point (1/8192 s: by 1.3 %, at most 2.9 %). With the
+#: perturbation a test scatters (case 2 sd 1.4 %, case 1 0.7 %) around a mean that is smooth in
+#: the design (its jitter along 11 designs, 0.36 %, is what 16 tests' standard errors give,
+#: 0.39 %; 1.47 % without) and moves by 0.5 % (standard error 0.16 %) at a 1/8192-s substep, a
+#: small bias of the default substep under the 1 % tolerance. `python -m bench.rths_scatter`.
+RTHS_OPTIONS: dict[str, Any] = {"perturb_plant": True}
+
+
 def rths_available() -> bool:
     """Does `rtho.rths.loop.run_test` exist (the simulated RTHS test)?"""
     try:
@@ -181,7 +224,10 @@ def base_spec(
     seed: int = 0,
     settings: dict[str, Any] | None = None,
 ) -> StudySpec:
-    """The bench's study of a case: the case's default record and scale, drift limit, bounds."""
+    """The bench's study of a case: the case's default record and scale, drift limit, bounds.
+
+    rths mode adds `RTHS_OPTIONS` (the lab's test-to-test variation) to the spec's defaults.
+    """
     return StudySpec.model_validate(
         {
             "name": f"bench {case} {optimizer} seed {seed}",
@@ -189,6 +235,7 @@ def base_spec(
             "mode": mode,
             "rate_hz": RATE_HZ,
             "optimizer": {"name": optimizer, "seed": seed, "settings": settings or {}},
+            "options": RTHS_OPTIONS if mode == "rths" else {},
         }
     )
 
@@ -271,16 +318,80 @@ def _evaluator(case: str, mode: str) -> Evaluator:
     return _EVALUATORS[(case, mode)]
 
 
-def check(case: str, params: dict[str, float], mode: str = "numerical") -> Evaluation:
-    """A design scored by one test (seed 0) in `mode`: what "within 1 %" is judged on.
+#: rths mode, "the same objective": a simulated RTHS test scatters from seed to seed (see
+#: RTHS_OPTIONS; case 2 about 1.3 % as a standard deviation, see `repeatability`), more than the
+#: 1 % tolerance, so one test per design makes the grid's minimum a lucky draw that re-testing
+#: the same design misses. A design's RTHS
+#: objective is therefore the mean test: the metrics averaged over RTHS_REPEATS tests with seeds
+#: 0 … RTHS_REPEATS - 1, the same seeds for every design (common random numbers), for the grid
+#: and for the answers alike (ours).
+RTHS_REPEATS = 32  # standard error about 0.25 % at the case-2 scatter
 
-    "numerical": the OPT-SIM model; "rths": one simulated RTHS test, the "same objective" figure.
+
+def mean_metrics(tests: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The kept metrics averaged over repeated tests of one design (NaN when any test failed)."""
+    out: dict[str, Any] = {}
+    for k in KEPT_METRICS:
+        values = [m.get(k, math.nan) for m in tests]
+        if isinstance(values[0], dict):
+            out[k] = {d: float(np.mean([v[d] for v in values])) for d in values[0]}
+        else:
+            out[k] = float(np.mean(values))
+    return out
+
+
+def design_metrics(case: str, mode: str, params: dict[str, float]) -> dict[str, Any]:
+    """A design's metrics: one numerical test, or the mean of RTHS_REPEATS RTHS tests."""
+    spec = base_spec(case, mode)
+    assert spec.records is not None
+    ref = spec.records[0]
+    ev = _evaluator(case, mode)
+    seeds = range(RTHS_REPEATS) if mode == "rths" else range(1)
+    tests = [ev(TestTask(0, 0, 0, params, ref.id, float(ref.scale), s)) for s in seeds]
+    return tests[0] if mode == "numerical" else mean_metrics(tests)
+
+
+def check(case: str, params: dict[str, float], mode: str = "numerical") -> Evaluation:
+    """A design scored in `mode`: what "within 1 %" is judged on.
+
+    "numerical": the OPT-SIM model; "rths": the mean of RTHS_REPEATS simulated RTHS tests, the
+    "same objective" figure.
     """
     spec = base_spec(case, mode)
+    assert spec.constraint is not None
+    m = design_metrics(case, mode, params)
+    return score_candidate(dict(params), [m], spec.constraint.limit_m)
+
+
+def repeatability(case: str, params: dict[str, float], n: int = 20) -> dict[str, Any]:
+    """One design tested by simulated RTHS at seeds 0 … n-1: the scatter of a single test."""
+    spec = base_spec(case, "rths")
     assert spec.records is not None and spec.constraint is not None
     ref = spec.records[0]
-    m = _evaluator(case, mode)(TestTask(0, 0, 0, params, ref.id, float(ref.scale), 0))
-    return score_candidate(dict(params), [m], spec.constraint.limit_m)
+    ev = _evaluator(case, "rths")
+    values = np.array(
+        [
+            score_candidate(
+                dict(params),
+                [ev(TestTask(0, 0, 0, params, ref.id, float(ref.scale), s))],
+                spec.constraint.limit_m,
+            ).objective
+            for s in range(n)
+        ]
+    )
+    mean = float(values.mean())
+    return {
+        "params": params,
+        "n_tests": n,
+        "mean": mean,
+        "sd_pct": 100 * float(values.std(ddof=1)) / mean,
+        "min": float(values.min()),
+        "max": float(values.max()),
+        # how often one test of this very design lands within 1 % of its own mean
+        "single_within_1pct_of_mean": int(np.sum(np.abs(values / mean - 1.0) <= WITHIN)),
+        # and within 1 % of its lowest test, the criterion a one-test-per-design grid implies
+        "single_within_1pct_of_min": int(np.sum(values / values.min() - 1.0 <= WITHIN)),
+    }
 
 
 # --- the dense-grid optimum ---------------------------------------------------------------------
@@ -332,17 +443,9 @@ def on_window_edge(case: str, best: dict[str, float], window: list[dict[str, flo
 MAX_RECENTRES = 4
 
 
-def _grid_chunk(args: tuple[str, str, list[dict[str, float]], int]) -> list[dict[str, Any]]:
-    case, mode, designs, offset = args
-    spec = base_spec(case, mode)
-    ev = _evaluator(case, mode)
-    assert spec.records is not None
-    ref = spec.records[0]
-    out = []
-    for i, params in enumerate(designs):
-        task = TestTask(0, offset + i, 0, params, ref.id, float(ref.scale), seed=offset + i)
-        out.append(ev(task))
-    return out
+def _grid_chunk(args: tuple[str, str, list[dict[str, float]]]) -> list[dict[str, Any]]:
+    case, mode, designs = args
+    return [design_metrics(case, mode, params) for params in designs]
 
 
 def _stored_metrics(m: dict[str, Any]) -> dict[str, Any]:
@@ -372,6 +475,8 @@ def fingerprint(case: str, mode: str) -> str:
                 "rate": RATE_HZ,
                 "grid": GRID[case],
                 "recentres": MAX_RECENTRES,
+                "repeats": RTHS_REPEATS if mode == "rths" else 1,
+                "options": spec.options.model_dump(),
                 "records": [r.model_dump() for r in spec.records or []],
                 "limit": spec.constraint.limit_m if spec.constraint else None,
             },
@@ -411,11 +516,9 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
     started = time.perf_counter()
     n_jobs = getattr(pool, "_processes", 1) or 1
 
-    def evaluate_all(points: list[dict[str, float]], offset: int) -> list[dict[str, Any]]:
+    def evaluate_all(points: list[dict[str, float]]) -> list[dict[str, Any]]:
         size = max(1, math.ceil(len(points) / (4 * n_jobs)))
-        chunks = [
-            (case, mode, points[i : i + size], offset + i) for i in range(0, len(points), size)
-        ]
+        chunks = [(case, mode, points[i : i + size]) for i in range(0, len(points), size)]
         return [m for part in pool.map(_grid_chunk, chunks) for m in part]
 
     def best_of(points: list[dict[str, float]], metrics: list[dict[str, Any]]) -> Evaluation:
@@ -427,7 +530,7 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
         assert best is not None
         return best
 
-    metrics = evaluate_all(designs, 0)
+    metrics = evaluate_all(designs)
     coarse = best_of(designs, metrics)
     all_designs, all_metrics = list(designs), list(metrics)
     best = coarse
@@ -435,7 +538,7 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
         span = 1.0
         for round_ in range(MAX_RECENTRES + 2):
             window = refine_designs(case, best.params, span)
-            all_metrics += evaluate_all(window, len(all_designs))
+            all_metrics += evaluate_all(window)
             all_designs += window
             best = best_of(all_designs, all_metrics)
             if span < 1.0:
@@ -469,14 +572,20 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
 # --- one method, one seed -----------------------------------------------------------------------
 
 
-def method_settings(case: str, method: str, optimum: dict[str, Any] | None) -> tuple[str, dict]:
-    """Optimizer name and settings of a method for a case."""
+def method_settings(
+    case: str, method: str, optimum: dict[str, Any] | None, mode: str = "numerical"
+) -> tuple[str, dict]:
+    """Optimizer name and settings of a method for a case (rths mode: BO is `noise_aware`)."""
     if method in ("pso", "spso2011"):
         return method, {}
     settings = dict(BO_SETTINGS[case])
+    if mode == "rths":
+        settings.update(BO_RTHS_SETTINGS)
     if method == "bo_seeded":
         assert optimum is not None
         settings.update(BO_SEEDED_SETTINGS[case])
+        if mode == "rths":
+            settings.update(BO_SEEDED_RTHS_SETTINGS[case])
         settings["initial_points"] = [dict(optimum["best_params"])]
     return "bo", settings
 
@@ -490,7 +599,7 @@ def run_one(args: tuple[str, str, str, int]) -> dict[str, Any]:
     """
     case, mode, method, seed = args
     optimum = _OPTIMA[case]
-    name, settings = method_settings(case, method, optimum)
+    name, settings = method_settings(case, method, optimum, mode)
     spec = base_spec(case, mode, name, seed, settings)
     started = time.perf_counter()
     result = run_campaign(spec, _evaluator(case, mode))
@@ -520,7 +629,7 @@ def run_one(args: tuple[str, str, str, int]) -> dict[str, Any]:
 
 
 def _same_objective(case: str, measured: Evaluation | None) -> dict[str, Any]:
-    """rths mode: the answer re-tested by RTHS (seed 0) against the RTHS dense-grid optimum."""
+    """rths mode: the answer's mean RTHS test against the RTHS dense-grid optimum."""
     optimum = _RTHS_OPTIMA.get(case)
     if optimum is None or measured is None:
         return {}
@@ -559,7 +668,17 @@ def summarise(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
             if any("within_rths" in r for r in runs)
             else None
         ),
+        "within_1pct_rths_best_known": (
+            sum(bool(r.get("within_rths_best_known")) for r in runs)
+            if any("within_rths_best_known" in r for r in runs)
+            else None
+        ),
         "error_median_pct": 100 * statistics.median(errors) if errors else None,
+        "error_rths_median_pct": (
+            100 * statistics.median(r["error_rths"] for r in runs if "error_rths" in r)
+            if any("error_rths" in r for r in runs)
+            else None
+        ),
         # the study's own measurement of its answer against that answer's numerical score
         # (0 in numerical mode; the plant's RTHS-vs-numerical difference in rths mode)
         "measured_vs_numerical_median_pct": 100 * statistics.median(gaps) if gaps else None,
@@ -575,8 +694,9 @@ def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], mode: str) -> 
     """The figure that matters, as a markdown table.
 
     "within 1 % of grid opt." re-scores each answer on the numerical model against the numerical
-    dense grid; in rths mode "of RTHS grid opt." re-tests it by simulated RTHS against the dense
-    grid of the simulated RTHS objective (the objective the study measured). The target verdict
+    dense grid; in rths mode "of RTHS grid opt." compares its mean RTHS test with the dense
+    grid of the simulated RTHS objective (the objective the study measured), and "of RTHS best
+    known" with the lowest mean RTHS objective of that grid and of every answer. The target verdict
     is given against each.
     """
     rths = mode == "rths"
@@ -585,9 +705,9 @@ def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], mode: str) -> 
         "within 1 % of the dense-grid optimum.",
         "",
         "| case | method | median tests | min | IQR | max | within 1 % of grid opt. "
-        + ("| of RTHS grid opt. " if rths else "")
+        + ("| of RTHS grid opt. | of RTHS best known " if rths else "")
         + "| within 1 % of best known | max error % | target |",
-        "|---|---|---|---|---|---|---|" + ("---|" if rths else "") + "---|---|---|",
+        "|---|---|---|---|---|---|---|" + ("---|---|" if rths else "") + "---|---|---|",
     ]
 
     def verdict(s: dict[str, Any], within: int | None, target: int) -> str:
@@ -604,7 +724,12 @@ def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], mode: str) -> 
                 )
                 if rths:
                     tgt += " (RTHS grid: " + verdict(s, s.get("within_1pct_rths"), target) + ")"
-            rths_cell = f"{s.get('within_1pct_rths')}/{s['n_seeds']} | " if rths else ""
+            rths_cell = (
+                f"{s.get('within_1pct_rths')}/{s['n_seeds']} | "
+                f"{s.get('within_1pct_rths_best_known')}/{s['n_seeds']} | "
+                if rths
+                else ""
+            )
             lines.append(
                 f"| {case} | {method} | {s['tests_median']:g} | {s['tests_min']} | "
                 f"{s['tests_q1']:g}–{s['tests_q3']:g} | {s['tests_max']} | "
@@ -617,6 +742,7 @@ def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], mode: str) -> 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the bench, write the JSON, print the table."""
+    global RTHS_REPEATS  # --repeats; read by design_metrics in the forked workers
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="5 seeds instead of 20 (smoke run)")
     parser.add_argument("--seeds", type=int, default=None, help="number of seeds (default 20)")
@@ -632,7 +758,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--reference-only", action="store_true", help="compute the grid optima and stop"
     )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=RTHS_REPEATS,
+        help=f"rths mode: RTHS tests per design for the mean objective (default {RTHS_REPEATS})",
+    )
     args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
+    RTHS_REPEATS = args.repeats
 
     GRID["five-story-mr"] = {"points": args.case2_grid, "refine": args.case2_refine}
     n_seeds = args.seeds if args.seeds is not None else (5 if args.quick else 20)
@@ -675,6 +810,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             for case in cases:
                 # the same objective as the studies': the dense grid tested by simulated RTHS
                 rths_optima[case] = reference_optimum(case, "rths", pool, args.refresh_reference)
+                rths_optima[case]["repeatability"] = repeatability(
+                    case, rths_optima[case]["best_params"]
+                )
         _RTHS_OPTIMA.update(rths_optima)
     t_ref = time.perf_counter() - started
     if args.reference_only:
@@ -700,6 +838,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             if r["case"] == case and r["best_objective"] is not None:
                 r["error_best_known"] = (r["best_objective"] - best_known) / abs(best_known)
                 r["within_best_known"] = bool(r["feasible"] and r["error_best_known"] <= WITHIN)
+        if case in rths_optima:  # the same for the mean RTHS objective
+            found = [r["rths_objective"] for r in runs if r["case"] == case and r["rths_feasible"]]
+            best_known = min([float(rths_optima[case]["best_objective"]), *found])
+            rths_optima[case] = {**rths_optima[case], "best_known_objective": best_known}
+            for r in runs:
+                if r["case"] == case and "rths_objective" in r:
+                    err = (r["rths_objective"] - best_known) / abs(best_known)
+                    r["error_rths_best_known"] = err
+                    r["within_rths_best_known"] = bool(r["rths_feasible"] and err <= WITHIN)
     summary: dict[str, dict[str, dict[str, Any]]] = {}
     for case in cases:
         summary[case] = {}
@@ -712,8 +859,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "mode": mode,
         "mode_note": (
             "every test of every study is a simulated RTHS test (rtho.rths.loop.run_test, mode "
-            "rths, rig sim-shake-table / sim-actuator-mr, the spec's RTHS options, noise from "
-            "the per-test seed); the optimizers rank designs by these measurements"
+            "rths, rig sim-shake-table / sim-actuator-mr, the spec's RTHS options with "
+            "rths_options, sensor noise and plant perturbation from the per-test seed); the "
+            "optimizers rank designs by these measurements"
             if mode == "rths"
             else "every test numerical (case 1: rtho.numerical; case 2: run_test numerical)"
         ),
@@ -726,6 +874,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "figures; 'measured_objective' is what the study itself measured."
         ),
         "n_seeds": n_seeds,
+        "rths_options": RTHS_OPTIONS if mode == "rths" else None,
+        "rths_repeats": RTHS_REPEATS if mode == "rths" else None,
         "workers": args.workers,
         "rate_hz": RATE_HZ,
         "within": WITHIN,
@@ -733,8 +883,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "settings": {
             case: {
                 m: {
-                    "optimizer": method_settings(case, m, optima[case])[0],
-                    "settings": method_settings(case, m, optima[case])[1],
+                    "optimizer": method_settings(case, m, optima[case], mode)[0],
+                    "settings": method_settings(case, m, optima[case], mode)[1],
                 }
                 for m in methods
             }

@@ -27,6 +27,7 @@ import httpx
 import numpy as np
 from sqlalchemy import func, select
 from support.live import free_port, rtho_cmd, terminate, wait_for
+from support.specs import small_pso_spec
 
 from rtho.campaign import CampaignResult, TestTask, run_campaign
 from rtho.ground_motions import GroundMotion, read_record
@@ -57,18 +58,9 @@ def study_spec(
     record_id: str, swarm: int = 3, iterations: int = 4, seed: int = 11, name: str = "faults"
 ) -> dict[str, Any]:
     """A small numerical two-story PSO study on one record (no stall stop)."""
-    return {
-        "name": name,
-        "case": "two-story",
-        "mode": "numerical",
-        "rate_hz": RATE_HZ,
-        "records": [{"id": record_id, "scale": SCALE}],
-        "optimizer": {
-            "name": "pso",
-            "seed": seed,
-            "settings": {"swarm_size": swarm, "max_iterations": iterations, "stall_iterations": 0},
-        },
-    }
+    return small_pso_spec(
+        name, seed, swarm, iterations, (record_id, SCALE), RATE_HZ, {"stall_iterations": 0}
+    )
 
 
 _REFERENCES: dict[tuple[str, bytes], CampaignResult] = {}

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from support.live import LiveServer
+from support.specs import RATE_HZ, small_pso_spec
 
 from rtho.campaign import TestTask, run_campaign
 from rtho.catalog import load_record
@@ -34,23 +35,9 @@ from server.auth import allows
 from server.client import ApiError, Job, ResultMeta, RthoClient
 from server.config import Settings
 
-RATE_HZ = 256  # our choice: the lowest rate the spec allows, to keep the suite fast
-
 
 def _spec_data(swarm: int = 3, iterations: int = 3, **extra: Any) -> dict[str, Any]:
-    return {
-        "name": "api test",
-        "case": "two-story",
-        "mode": "numerical",
-        "rate_hz": RATE_HZ,
-        "records": [{"id": "LA02-standin", "scale": 0.1}],
-        "optimizer": {
-            "name": "pso",
-            "seed": 3,
-            "settings": {"swarm_size": swarm, "max_iterations": iterations},
-        },
-        **extra,
-    }
+    return small_pso_spec("api test", 3, swarm, iterations, **extra)
 
 
 @pytest.fixture

@@ -15,6 +15,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
+from support.specs import small_pso_spec
 
 from rtho.spec import StudySpec
 from server import queue
@@ -25,22 +26,9 @@ from server.db import Database
 from server.engine import Engine
 from server.models import Event, Study, TestJob
 
-RATE_HZ = 256  # the lowest rate the spec allows: a fast suite
-
 
 def _spec(swarm: int = 3, iterations: int = 3) -> dict[str, Any]:
-    return {
-        "name": "piggyback test",
-        "case": "two-story",
-        "mode": "numerical",
-        "rate_hz": RATE_HZ,
-        "records": [{"id": "LA02-standin", "scale": 0.1}],
-        "optimizer": {
-            "name": "pso",
-            "seed": 5,
-            "settings": {"swarm_size": swarm, "max_iterations": iterations},
-        },
-    }
+    return small_pso_spec("piggyback test", 5, swarm, iterations)
 
 
 @pytest.fixture

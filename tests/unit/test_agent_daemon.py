@@ -5,43 +5,23 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from collections.abc import Callable
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from support.agents import Handler, mock_agent, tiny_npz
 
-from rig_agent.agent import Agent, Backoff, HeartbeatThread, json_safe
-from rig_agent.config import AgentConfig
-from rtho.channels import Channels
+from rig_agent.agent import Backoff, HeartbeatThread, json_safe
 from server.client import RthoClient
-
-Handler = Callable[[httpx.Request], httpx.Response]
-
-
-def _agent(tmp_path: Path, handler: Handler) -> Agent:
-    cfg = AgentConfig(
-        server="http://rtho.test", token="t", rig_kind="numerical", name="unit", data_dir=tmp_path
-    )
-    agent = Agent(cfg)
-    agent.client.close()
-    agent.client = RthoClient(cfg.server, token="t", transport=httpx.MockTransport(handler))
-    return agent
-
-
-def _npz() -> bytes:
-    ch = Channels(dt=0.01)
-    ch.add("t", np.arange(4) * 0.01, "s")
-    return ch.to_npz_bytes()
 
 
 def test_unreachable_server_keeps_the_result(tmp_path: Path) -> None:
     def down(request: httpx.Request) -> httpx.Response:
         raise httpx.ConnectError("connection refused", request=request)
 
-    agent = _agent(tmp_path, down)
-    agent.outbox.put_result(3, "lease", {"status": "completed"}, _npz())
+    agent = mock_agent(tmp_path, down)
+    agent.outbox.put_result(3, "lease", {"status": "completed"}, tiny_npz())
     assert agent.flush_outbox() is False
     [entry] = agent.outbox.pending()
     assert entry.attempts == 1 and "ConnectError" in entry.last_error
@@ -54,8 +34,8 @@ def test_acknowledged_results_are_deleted_and_uploads_are_complete(tmp_path: Pat
         seen.append(request)
         return httpx.Response(200, json={"test_id": 3, "status": "done", "duplicate": False})
 
-    agent = _agent(tmp_path, ok)
-    npz = _npz()
+    agent = mock_agent(tmp_path, ok)
+    npz = tiny_npz()
     agent.outbox.put_result(3, "lease-3", {"status": "completed"}, npz)
     agent.outbox.put_interrupted(4, "lease-4", "stopped by the server")
     assert agent.flush_outbox() is True
@@ -71,8 +51,8 @@ def test_acknowledged_results_are_deleted_and_uploads_are_complete(tmp_path: Pat
 
 @pytest.mark.parametrize("status", [500, 503, 429, 401])
 def test_transient_answers_keep_the_entry(tmp_path: Path, status: int) -> None:
-    agent = _agent(tmp_path, lambda r: httpx.Response(status, json={"detail": "busy"}))
-    agent.outbox.put_result(5, "lease", {"status": "completed"}, _npz())
+    agent = mock_agent(tmp_path, lambda r: httpx.Response(status, json={"detail": "busy"}))
+    agent.outbox.put_result(5, "lease", {"status": "completed"}, tiny_npz())
     assert agent.flush_outbox() is False
     assert len(agent.outbox.pending()) == 1 and agent.outbox.rejected() == []
 
@@ -85,10 +65,10 @@ def test_a_refused_result_is_kept_under_rejected_and_the_rest_still_goes(tmp_pat
             return httpx.Response(409, json={"detail": "not claimed"})
         return httpx.Response(200, json={"duplicate": True})
 
-    agent = _agent(tmp_path, handler)
-    agent.outbox.put_result(1, "old", {"status": "completed"}, _npz())
+    agent = mock_agent(tmp_path, handler)
+    agent.outbox.put_result(1, "old", {"status": "completed"}, tiny_npz())
     agent.outbox.put_interrupted(2, "old2", "why")
-    agent.outbox.put_result(3, "l3", {"status": "completed"}, _npz())
+    agent.outbox.put_result(3, "l3", {"status": "completed"}, tiny_npz())
     assert agent.flush_outbox() is True
     assert agent.outbox.pending() == []
     [rejected] = agent.outbox.rejected()
@@ -181,9 +161,9 @@ def test_upload_before_exit_backs_off_and_gives_up_at_the_deadline(tmp_path: Pat
         calls.append(time.monotonic())
         raise httpx.ConnectError("refused", request=request)
 
-    agent = _agent(tmp_path, down)
+    agent = mock_agent(tmp_path, down)
     agent.shutdown.set()  # leaving, as after SIGTERM
-    agent.outbox.put_result(1, "lease", {"status": "completed"}, _npz())
+    agent.outbox.put_result(1, "lease", {"status": "completed"}, tiny_npz())
     started = time.monotonic()
     assert agent._upload_phase(started + 1.0) is False
     assert 0.9 <= time.monotonic() - started < 3.0
@@ -203,10 +183,10 @@ def test_full_daemon_run_against_a_fake_server(tmp_path: Path) -> None:
             return httpx.Response(204)
         return httpx.Response(200, json={"duplicate": False})
 
-    agent = _agent(tmp_path, handler)
+    agent = mock_agent(tmp_path, handler)
     agent.exit_when_idle_s = 0.3
     agent.idle_backoff = Backoff(base_s=0.05, max_s=0.1)
-    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, _npz())
+    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, tiny_npz())
     assert agent.run() == 0
     assert paths[:3] == ["/api/agents/register", "/api/tests/9/result", "/api/agents/4/claim"]
     states = [b.value for _, _, b, _ in agent.machine.history]

@@ -8,35 +8,14 @@ down is given back (reported interrupted), never left to its lease expiry.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
+from support.agents import mock_agent, tiny_npz
 
 from rig_agent.agent import Agent, Backoff
-from rig_agent.config import AgentConfig
-from rtho.channels import Channels
-from server.client import RthoClient
-
-Handler = Callable[[httpx.Request], httpx.Response]
-
-
-def _agent(tmp_path: Path, handler: Handler, **kwargs: Any) -> Agent:
-    cfg = AgentConfig(
-        server="http://rtho.test", token="t", rig_kind="numerical", name="unit", data_dir=tmp_path
-    )
-    agent = Agent(cfg, rig_factory=lambda _: None, **kwargs)  # numerical: no rig, no warm-up
-    agent.client.close()
-    agent.client = RthoClient(cfg.server, token="t", transport=httpx.MockTransport(handler))
-    return agent
-
-
-def _npz() -> bytes:
-    ch = Channels(dt=0.01)
-    ch.add("t", np.arange(4) * 0.01, "s")
-    return ch.to_npz_bytes()
 
 
 def _job(test_id: int) -> dict[str, Any]:
@@ -74,15 +53,15 @@ def test_only_the_last_pending_result_asks_for_the_next_job(tmp_path: Path) -> N
         asked[request.url.path] = _claim_next(request)
         return httpx.Response(200, json={"duplicate": False, "next": None})
 
-    agent = _agent(tmp_path, handler)
+    agent = mock_agent(tmp_path, handler, rig_factory=lambda _: None)
     agent.agent_id = 4
-    agent.outbox.put_result(7, "lease-7", {"status": "completed"}, _npz())
-    agent.outbox.put_result(8, "lease-8", {"status": "completed"}, _npz())
+    agent.outbox.put_result(7, "lease-7", {"status": "completed"}, tiny_npz())
+    agent.outbox.put_result(8, "lease-8", {"status": "completed"}, tiny_npz())
     assert agent.flush_outbox() is True
     assert asked == {"/api/tests/7/result": None, "/api/tests/8/result": "4"}
     # shutting down: no next job is asked for
     agent.shutdown.set()
-    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, _npz())
+    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, tiny_npz())
     assert agent.flush_outbox() is True
     assert asked["/api/tests/9/result"] is None
 
@@ -103,7 +82,7 @@ def test_the_job_in_the_answer_runs_without_a_claim(tmp_path: Path) -> None:
             return httpx.Response(200, json={"duplicate": False, "next": _job(10)})
         return httpx.Response(200, json={"duplicate": False})
 
-    agent = _agent(tmp_path, handler, max_tests=2)
+    agent = mock_agent(tmp_path, handler, rig_factory=lambda _: None, max_tests=2)
     assert agent.run() == 0
     assert agent.tests_run == 2
     assert [c for c in calls if c[0] != "/api/tests/9/heartbeat"] == [
@@ -126,9 +105,9 @@ def test_no_job_in_the_answer_goes_back_to_claiming(tmp_path: Path) -> None:
             return httpx.Response(204)
         return httpx.Response(200, json={"duplicate": True, "next": None})
 
-    agent = _agent(tmp_path, handler, exit_when_idle_s=0.3)
+    agent = mock_agent(tmp_path, handler, rig_factory=lambda _: None, exit_when_idle_s=0.3)
     agent.idle_backoff = Backoff(base_s=0.05, max_s=0.1)
-    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, _npz())
+    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, tiny_npz())
     assert agent.run() == 0
     assert paths[:3] == ["/api/agents/register", "/api/tests/9/result", "/api/agents/4/claim"]
 
@@ -150,8 +129,8 @@ def test_a_job_got_while_shutting_down_is_given_back(tmp_path: Path) -> None:
             return httpx.Response(200, json={"test_id": 10, "status": "queued"})
         return httpx.Response(500)
 
-    agent = _agent(tmp_path, handler)
-    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, _npz())
+    agent = mock_agent(tmp_path, handler, rig_factory=lambda _: None)
+    agent.outbox.put_result(9, "lease-9", {"status": "completed"}, tiny_npz())
     assert agent.run() == 0
     assert calls == ["/api/agents/register", "/api/tests/9/result", "/api/tests/10/interrupted"]
     assert agent.tests_run == 0 and agent.outbox.pending() == []

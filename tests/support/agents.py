@@ -1,0 +1,35 @@
+"""Shared pieces of the agent unit tests: an Agent whose server is an httpx mock, tiny channels."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from rig_agent.agent import Agent
+from rig_agent.config import AgentConfig
+from rtho.channels import Channels
+from server.client import RthoClient
+
+Handler = Callable[[httpx.Request], httpx.Response]
+
+
+def mock_agent(tmp_path: Path, handler: Handler, **kwargs: Any) -> Agent:
+    """A numerical-rig Agent (data in tmp_path) whose every request goes to `handler`."""
+    cfg = AgentConfig(
+        server="http://rtho.test", token="t", rig_kind="numerical", name="unit", data_dir=tmp_path
+    )
+    agent = Agent(cfg, **kwargs)
+    agent.client.close()
+    agent.client = RthoClient(cfg.server, token="t", transport=httpx.MockTransport(handler))
+    return agent
+
+
+def tiny_npz() -> bytes:
+    """A valid four-sample channels file."""
+    ch = Channels(dt=0.01)
+    ch.add("t", np.arange(4) * 0.01, "s")
+    return ch.to_npz_bytes()

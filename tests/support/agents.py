@@ -33,3 +33,18 @@ def tiny_npz() -> bytes:
     ch = Channels(dt=0.01)
     ch.add("t", np.arange(4) * 0.01, "s")
     return ch.to_npz_bytes()
+
+
+def idle_server(paths: list[str], upload_answer: dict[str, Any]) -> Handler:
+    """A fake server that registers agent 4, has no job for it and answers every upload with
+    `upload_answer`; each request's path is appended to `paths`."""
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        paths.append(request.url.path)
+        if request.url.path == "/api/agents/register":
+            return httpx.Response(200, json={"agent_id": 4})
+        if request.url.path == "/api/agents/4/claim":
+            return httpx.Response(204)
+        return httpx.Response(200, json=upload_answer)
+
+    return handler

@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from support.agents import Handler, mock_agent, tiny_npz
+from support.agents import Handler, idle_server, mock_agent, tiny_npz
 
 from rig_agent.agent import Backoff, HeartbeatThread, json_safe
 from server.client import RthoClient
@@ -174,14 +174,7 @@ def test_upload_before_exit_backs_off_and_gives_up_at_the_deadline(tmp_path: Pat
 def test_full_daemon_run_against_a_fake_server(tmp_path: Path) -> None:
     """register -> claim (none) -> exit when idle; then a result in the outbox goes first."""
     paths: list[str] = []
-
-    def handler(request: httpx.Request) -> httpx.Response:
-        paths.append(request.url.path)
-        if request.url.path == "/api/agents/register":
-            return httpx.Response(200, json={"agent_id": 4})
-        if request.url.path == "/api/agents/4/claim":
-            return httpx.Response(204)
-        return httpx.Response(200, json={"duplicate": False})
+    handler = idle_server(paths, {"duplicate": False})
 
     agent = mock_agent(tmp_path, handler)
     agent.exit_when_idle_s = 0.3

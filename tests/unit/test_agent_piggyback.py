@@ -13,7 +13,7 @@ from typing import Any
 
 import httpx
 import numpy as np
-from support.agents import mock_agent, tiny_npz
+from support.agents import idle_server, mock_agent, tiny_npz
 
 from rig_agent.agent import Agent, Backoff
 
@@ -96,14 +96,7 @@ def test_the_job_in_the_answer_runs_without_a_claim(tmp_path: Path) -> None:
 
 def test_no_job_in_the_answer_goes_back_to_claiming(tmp_path: Path) -> None:
     paths: list[str] = []
-
-    def handler(request: httpx.Request) -> httpx.Response:
-        paths.append(request.url.path)
-        if request.url.path == "/api/agents/register":
-            return httpx.Response(200, json={"agent_id": 4})
-        if request.url.path == "/api/agents/4/claim":
-            return httpx.Response(204)
-        return httpx.Response(200, json={"duplicate": True, "next": None})
+    handler = idle_server(paths, {"duplicate": True, "next": None})
 
     agent = mock_agent(tmp_path, handler, rig_factory=lambda _: None, exit_when_idle_s=0.3)
     agent.idle_backoff = Backoff(base_s=0.05, max_s=0.1)

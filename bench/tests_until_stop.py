@@ -5,8 +5,8 @@ Run `python -m bench.tests_until_stop [--quick]` from the repository root. For c
 method runs a whole study through `rtho.campaign.run_campaign` once per seed until its own stop
 rule fires; the count of tests it spent and its best design are recorded. The optimum is the best
 feasible point of a dense grid of the numerical model's objective (400 values of c_b for case 1;
-for case 2 a 20 x 20 grid of (eta, omega_f) refined around its best point, see `GRID`); an answer
-is "within 1 %" as defined below.
+for case 2 a 20 x 20 grid of (eta, log omega_f) refined around its three best separate points,
+see `GRID`); an answer is "within 1 %" as defined below.
 
 Methods (settings are in `METHODS` / `BO_SETTINGS` and written to the JSON):
 
@@ -61,6 +61,7 @@ spread (min / IQR / max) over the seeds, and how many seeds ended within 1 %.
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import math
@@ -86,14 +87,18 @@ REPO = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).resolve().parent / "results"
 RATE_HZ = 1024  # seed study loop rate (spec default)
 WITHIN = 0.01  # "within 1 % of the optimum" (the brief's criterion)
-#: grid per case: `points` evenly spaced values per variable (bounds included), then a `refine` x
-#: `refine` grid spanning +-1 coarse step around the best coarse point (0: no refinement). Case 1
-#: is the brief's 400 values; case 2 is 20 x 20 refined by 9 x 9 (481 tests, a local spacing of a
-#: quarter coarse step, finer than 60 x 60 near the optimum; ours, for the time budget). Use
-#: `--case2-grid 60 --case2-refine 0` for the brief's plain 60 x 60 grid.
-GRID: dict[str, dict[str, int]] = {
-    "two-story": {"points": 400, "refine": 0},
-    "five-story-mr": {"points": 20, "refine": 9},
+#: grid per case: `points` values per variable (bounds included; evenly spaced, or evenly in the
+#: logarithm for the variables in `log`, as BO searches them), then a `refine` x `refine` grid
+#: spanning +-1 coarse step around each of the `starts` best coarse points that lie at least two
+#: coarse steps apart (0: no refinement). Case 1 is the brief's 400 values. Case 2 is 20 x 20
+#: with omega_f (0.5-15 rad/s) log-spaced, refined by 9 x 9 around its 3 best separate points
+#: (ours, for the time budget): its valley is long and nearly flat under RTHS, so one refinement
+#: followed the wrong end of it (0.382 m/s^2, against 0.3766 near (0.91, 3.10) on a 31 x 31 grid
+#: of the valley), and a linear omega_f grid steps by 25 % near the optimum. Use `--case2-grid 60
+#: --case2-refine 0` for a plain 60 x 60 grid.
+GRID: dict[str, dict[str, Any]] = {
+    "two-story": {"points": 400, "refine": 0, "log": [], "starts": 1},
+    "five-story-mr": {"points": 20, "refine": 9, "log": ["omega_f"], "starts": 3},
 }
 #: targets (median tests until stop; seeded BO in brackets) from the brief; never loosened
 TARGETS = {
@@ -138,6 +143,8 @@ BO_SETTINGS: dict[str, dict[str, Any]] = {
 }
 #: rths mode: a test scatters (see RTHS_OPTIONS), so BO uses its noise-aware rules (EI on the
 #: objective's own posterior, the lowest posterior mean as incumbent and as the reported design)
+#: and knows the scatter (`noise_sd`: the relative sd of 20 tests of the model's optimum, measured
+#: before the studies as a lab measures its rig's repeatability; `_NOISE_SD`)
 BO_RTHS_SETTINGS: dict[str, Any] = {"noise_aware": True}
 #: rths mode, seeded BO on case 2: the tests go to the model's error around the model's answer
 #: (the optimizer's `local_start`: the OPT-SIM optimum and 2 d = 4 more points in the trust region
@@ -310,6 +317,7 @@ class Evaluator:
 _EVALUATORS: dict[tuple[str, str], Evaluator] = {}
 _OPTIMA: dict[str, dict[str, Any]] = {}
 _RTHS_OPTIMA: dict[str, dict[str, Any]] = {}  # rths mode: the dense grid of the measured objective
+_NOISE_SD: dict[str, float] = {}  # rths mode: a test's relative scatter, measured (BO's noise_sd)
 
 
 def _evaluator(case: str, mode: str) -> Evaluator:
@@ -408,12 +416,17 @@ def _product(axes: dict[str, list[float]]) -> list[dict[str, float]]:
     return designs
 
 
+def _axis(case: str, name: str, lo: float, hi: float, n: int) -> list[float]:
+    """n grid values from lo to hi: evenly spaced, or evenly in the log for GRID[case]["log"]."""
+    if name in GRID[case]["log"]:
+        return np.geomspace(lo, hi, n).tolist()
+    return np.linspace(lo, hi, n).tolist()
+
+
 def grid_designs(case: str) -> list[dict[str, float]]:
     """The coarse grid of a case: GRID[case]["points"] values per variable, bounds included."""
     n = GRID[case]["points"]
-    return _product(
-        {k: np.linspace(lo, hi, n).tolist() for k, (lo, hi) in _case_bounds(case).items()}
-    )
+    return _product({k: _axis(case, k, lo, hi, n) for k, (lo, hi) in _case_bounds(case).items()})
 
 
 def refine_designs(
@@ -423,9 +436,40 @@ def refine_designs(
     n, r = GRID[case]["points"], GRID[case]["refine"]
     axes = {}
     for k, (lo, hi) in _case_bounds(case).items():
-        half = span_steps * (hi - lo) / (n - 1)
-        axes[k] = np.linspace(max(lo, centre[k] - half), min(hi, centre[k] + half), r).tolist()
+        if k in GRID[case]["log"]:
+            half = span_steps * math.log(hi / lo) / (n - 1)
+            a = max(lo, centre[k] * math.exp(-half))
+            b = min(hi, centre[k] * math.exp(half))
+        else:
+            half = span_steps * (hi - lo) / (n - 1)
+            a, b = max(lo, centre[k] - half), min(hi, centre[k] + half)
+        axes[k] = _axis(case, k, a, b, r)
     return _product(axes)
+
+
+def separate_starts(case: str, ranked: list[dict[str, float]], k: int) -> list[dict[str, float]]:
+    """The first k designs of `ranked` (coarse-grid points, best first) two coarse steps apart."""
+    n = GRID[case]["points"]
+    bounds = _case_bounds(case)
+
+    def index(d: dict[str, float]) -> list[int]:
+        out = []
+        for name, (lo, hi) in bounds.items():
+            if name in GRID[case]["log"]:
+                u = math.log(d[name] / lo) / math.log(hi / lo)
+            else:
+                u = (d[name] - lo) / (hi - lo)
+            out.append(round(u * (n - 1)))
+        return out
+
+    chosen: list[dict[str, float]] = []
+    for d in ranked:
+        i = index(d)
+        if all(max(abs(a - b) for a, b in zip(i, index(c), strict=True)) >= 2 for c in chosen):
+            chosen.append(d)
+        if len(chosen) == k:
+            break
+    return chosen
 
 
 def on_window_edge(case: str, best: dict[str, float], window: list[dict[str, float]]) -> bool:
@@ -533,18 +577,35 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
     metrics = evaluate_all(designs)
     coarse = best_of(designs, metrics)
     all_designs, all_metrics = list(designs), list(metrics)
-    best = coarse
     if GRID[case]["refine"] > 0:
-        span = 1.0
-        for round_ in range(MAX_RECENTRES + 2):
-            window = refine_designs(case, best.params, span)
-            all_metrics += evaluate_all(window)
-            all_designs += window
-            best = best_of(all_designs, all_metrics)
-            if span < 1.0:
-                break
-            if not on_window_edge(case, best.params, window) or round_ >= MAX_RECENTRES:
-                span = 0.5
+        scored = [
+            (score_candidate(d, [m], spec.constraint.limit_m), d)  # type: ignore[union-attr]
+            for d, m in zip(designs, metrics, strict=True)
+        ]
+        ranked = sorted(
+            scored,
+            key=functools.cmp_to_key(
+                lambda a, b: -1 if better(a[0], b[0]) else (1 if better(b[0], a[0]) else 0)
+            ),
+        )
+        starts = separate_starts(case, [d for _, d in ranked], int(GRID[case]["starts"]))
+        for start in starts:  # one refinement chain per start, each following its own best
+            chain_designs, chain_metrics = [start], [metrics[designs.index(start)]]
+            best = best_of(chain_designs, chain_metrics)
+            span = 1.0
+            for round_ in range(MAX_RECENTRES + 2):
+                window = refine_designs(case, best.params, span)
+                window_metrics = evaluate_all(window)
+                chain_designs += window
+                chain_metrics += window_metrics
+                best = best_of(chain_designs, chain_metrics)
+                if span < 1.0:
+                    break
+                if not on_window_edge(case, best.params, window) or round_ >= MAX_RECENTRES:
+                    span = 0.5
+            all_designs += chain_designs[1:]
+            all_metrics += chain_metrics[1:]
+    best = best_of(all_designs, all_metrics)
     if mode == "numerical":
         for params, m in zip(all_designs, all_metrics, strict=True):
             task = TestTask(0, 0, 0, params, ref_rec.id, float(ref_rec.scale), 0)
@@ -581,6 +642,8 @@ def method_settings(
     settings = dict(BO_SETTINGS[case])
     if mode == "rths":
         settings.update(BO_RTHS_SETTINGS)
+        if case in _NOISE_SD:
+            settings["noise_sd"] = _NOISE_SD[case]
     if method == "bo_seeded":
         assert optimum is not None
         settings.update(BO_SEEDED_SETTINGS[case])
@@ -769,7 +832,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--repeats must be >= 1")
     RTHS_REPEATS = args.repeats
 
-    GRID["five-story-mr"] = {"points": args.case2_grid, "refine": args.case2_refine}
+    GRID["five-story-mr"].update(points=args.case2_grid, refine=args.case2_refine)
     n_seeds = args.seeds if args.seeds is not None else (5 if args.quick else 20)
     mode = args.mode
     if mode == "auto":
@@ -813,6 +876,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 rths_optima[case]["repeatability"] = repeatability(
                     case, rths_optima[case]["best_params"]
                 )
+                # what a lab measures before its campaign: the scatter at the model's optimum
+                scatter = repeatability(case, optima[case]["best_params"])
+                rths_optima[case]["scatter_at_model_optimum"] = scatter
+                _NOISE_SD[case] = round(scatter["sd_pct"] / 100.0, 4)
         _RTHS_OPTIMA.update(rths_optima)
     t_ref = time.perf_counter() - started
     if args.reference_only:

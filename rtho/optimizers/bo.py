@@ -51,7 +51,12 @@ that EI improves on is the lowest posterior mean at a measured-feasible design i
 lowest single measurement; and (iii) `best`, the design the study reports (and the trust
 region's centre), is that design: the measured-feasible design of lowest posterior mean under the
 GP fitted on every observation (composite: the largest of the component means), not the one
-that happened to measure lowest.
+that happened to measure lowest. When a test's scatter is known (`noise_sd`, default None: the
+relative standard deviation of one test's objective, e.g. from repeated tests of one design), the
+objective's and the components' GPs take it as a fixed white noise, (noise_sd x |mean|)^2, instead
+of fitting one under `noise_level_max`: a capped fitted noise is smaller than a rig's scatter in a
+trust region, where the scatter is most of the spread, and the GP then bends through the lucky
+draws.
 
 The initial design is a seeded Latin hypercube (scipy.stats.qmc) of `n_initial` points (default
 2d + 2: 4 for one variable, 6 for two; ours), asked as one batch; `initial_points` replace its
@@ -152,24 +157,49 @@ class BOSettings(BaseModel):
     composite: bool = False
     composite_samples: int = Field(default=128, ge=8, le=4096)
     noise_aware: bool = False
+    noise_sd: float | None = Field(default=None, gt=0.0, le=1.0)
     local_start: bool = False
 
 
-def make_kernel(dim: int, noise_level_max: float = 1e-2) -> Kernel:
-    """Constant x Matern 5/2 (ARD) + white noise, on normalised inputs and normalised outputs."""
-    return ConstantKernel(1.0, (1e-3, 1e3)) * Matern(
-        length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e2), nu=2.5
-    ) + WhiteKernel(
-        noise_level=min(1e-6, noise_level_max), noise_level_bounds=(1e-10, noise_level_max)
+def make_kernel(
+    dim: int, noise_level_max: float = 1e-2, noise_level: float | None = None
+) -> Kernel:
+    """Constant x Matern 5/2 (ARD) + white noise, on normalised inputs and normalised outputs.
+
+    `noise_level` (normalised units) fixes the white noise instead of fitting it.
+    """
+    white = (
+        WhiteKernel(noise_level=noise_level, noise_level_bounds="fixed")
+        if noise_level is not None
+        else WhiteKernel(
+            noise_level=min(1e-6, noise_level_max), noise_level_bounds=(1e-10, noise_level_max)
+        )
+    )
+    return (
+        ConstantKernel(1.0, (1e-3, 1e3))
+        * Matern(length_scale=np.full(dim, 0.3), length_scale_bounds=(1e-2, 1e2), nu=2.5)
+        + white
     )
 
 
 def fit_gp(
-    x: np.ndarray, y: np.ndarray, random_state: int, noise_level_max: float = 1e-2
+    x: np.ndarray,
+    y: np.ndarray,
+    random_state: int,
+    noise_level_max: float = 1e-2,
+    noise_sd: float | None = None,
 ) -> GaussianProcessRegressor:
-    """Fit a GP with hyperparameters by maximum likelihood (deterministic for a random_state)."""
+    """Fit a GP with hyperparameters by maximum likelihood (deterministic for a random_state).
+
+    `noise_sd` (a test's known relative scatter) fixes the white noise at (noise_sd |mean y|)^2,
+    in the normalised units that `normalize_y` fits in.
+    """
+    noise_level = None
+    if noise_sd is not None:
+        spread = float(np.std(y)) or 1.0  # as sklearn's normalisation (a zero spread -> 1)
+        noise_level = max((noise_sd * abs(float(np.mean(y))) / spread) ** 2, 1e-10)
     gp = GaussianProcessRegressor(
-        kernel=make_kernel(x.shape[1], noise_level_max),
+        kernel=make_kernel(x.shape[1], noise_level_max, noise_level),
         normalize_y=True,
         n_restarts_optimizer=1,  # ours: one random restart besides the start
         random_state=random_state,
@@ -429,7 +459,7 @@ class BayesianOptimizer(Optimizer):
             pts = lo + (hi - lo) * self.rng.random((batch, self.dim))
             return pts.tolist(), math.inf, None
         x_f, y_f = x[finite], obj[finite]
-        gp_f = fit_gp(x_f, y_f, self._gp_seed(0), self.cfg.noise_level_max)
+        gp_f = fit_gp(x_f, y_f, self._gp_seed(0), self.cfg.noise_level_max, self.cfg.noise_sd)
         gps_c = self._component_gps(x_f, [ev for ev, k in zip(evals, finite, strict=True) if k])
         eps = None
         if gps_c:
@@ -534,7 +564,9 @@ class BayesianOptimizer(Optimizer):
         if finite.sum() < 2 or not feas.any():
             return None
         evals = [ev for ev, k in zip(self.evaluations, finite, strict=True) if k]
-        gp_f = fit_gp(x[finite], obj[finite], self._gp_seed(3), self.cfg.noise_level_max)
+        gp_f = fit_gp(
+            x[finite], obj[finite], self._gp_seed(3), self.cfg.noise_level_max, self.cfg.noise_sd
+        )
         mu = self._posterior_mean(gp_f, self._component_gps(x[finite], evals), x[feas])
         return [ev for ev, k in zip(self.evaluations, feas, strict=True) if k][int(np.argmin(mu))]
 
@@ -551,7 +583,8 @@ class BayesianOptimizer(Optimizer):
         if not np.all(np.isfinite(c)):
             return []
         return [
-            fit_gp(x_f, c[:, j], self._gp_seed(10 + j), self.cfg.noise_level_max) for j in range(n)
+            fit_gp(x_f, c[:, j], self._gp_seed(10 + j), self.cfg.noise_level_max, self.cfg.noise_sd)
+            for j in range(n)
         ]
 
     def _maximise(

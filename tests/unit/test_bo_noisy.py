@@ -113,3 +113,33 @@ def test_local_start_walks_to_the_optimum_and_survives_the_state_round_trip() ->
 def test_local_start_needs_a_start() -> None:
     with pytest.raises(ValueError, match="local_start"):
         make_optimizer(OptimizerSpec(name="bo", seed=0, settings={"local_start": True}), UNIT)
+
+
+def test_noise_sd_fixes_the_white_noise_at_the_known_scatter() -> None:
+    rng = np.random.default_rng(1)
+    x = 0.2 + 0.2 * rng.random((10, 1))  # near the floor, where the scatter is most of the spread
+    y = np.array([bowl(v) for v in x[:, 0]]) + rng.normal(0.0, 0.014, 10)
+    gp = fit_gp(x, y, 0, noise_sd=0.014)
+    noise_var = gp.kernel_.k2.noise_level * gp._y_train_std**2  # back in the objective's units
+    assert noise_var == pytest.approx((0.014 * np.mean(y)) ** 2, rel=1e-9)
+    # a fitted noise stops at its cap (1 % of the normalised variance), and the GP then bends
+    # through the scatter (shorter length scale); the known noise is not capped
+    capped = fit_gp(x, y, 0)
+    assert capped.kernel_.k2.noise_level == pytest.approx(1e-2)
+    assert gp.kernel_.k2.noise_level > 2e-2
+    assert capped.kernel_.k1.k2.length_scale < gp.kernel_.k1.k2.length_scale
+
+
+def test_noise_sd_smooths_the_lucky_draw_that_a_capped_noise_fits() -> None:
+    # the default cap (1 % of the variance) makes the GP pass through the lucky 0.99 at 0.45;
+    # a known 2 % scatter (the lucky draw is 1.6 sd low) lets it see the bowl and report its floor
+    capped = told({"noise_aware": True}, POINTS, VALUES)
+    known = told({"noise_aware": True, "noise_sd": 0.02}, POINTS, VALUES)
+    assert capped.best is not None and capped.best.params["x"] == pytest.approx(0.45)
+    assert known.best is not None and 0.2 <= known.best.params["x"] <= 0.4
+
+
+def test_noise_sd_must_be_a_fraction() -> None:
+    for bad in (0.0, -0.01, 1.5):
+        with pytest.raises(ValueError, match="noise_sd"):
+            make_optimizer(OptimizerSpec(name="bo", seed=0, settings={"noise_sd": bad}), UNIT)

@@ -624,7 +624,7 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
         "designs": all_designs,
         "metrics": [_stored_metrics(m) for m in all_metrics],
     }
-    store = {fp: entry}
+    store = {**dict(list(store.items())[-2:]), fp: entry}  # the last three fingerprints
     RESULTS.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(store))
     return entry
@@ -822,6 +822,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--reference-only", action="store_true", help="compute the grid optima and stop"
     )
     parser.add_argument(
+        "--perturb-scale",
+        type=float,
+        default=1.0,
+        help="rths mode: x the plant's relative 1-sigma per test (RTHS option perturb_scale; "
+        "default 1, the benchmark's)",
+    )
+    parser.add_argument(
         "--repeats",
         type=int,
         default=RTHS_REPEATS,
@@ -831,6 +838,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
     RTHS_REPEATS = args.repeats
+    if not (0.0 < args.perturb_scale <= 4.0):
+        parser.error("--perturb-scale must be in (0, 4]")
+    if args.perturb_scale != 1.0:  # read by base_spec in the forked workers
+        RTHS_OPTIONS["perturb_scale"] = args.perturb_scale
 
     GRID["five-story-mr"].update(points=args.case2_grid, refine=args.case2_refine)
     n_seeds = args.seeds if args.seeds is not None else (5 if args.quick else 20)

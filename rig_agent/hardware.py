@@ -19,7 +19,8 @@ Packet layout (all little-endian)::
 Payloads:
 
     PREPARE     agent -> target  [rate_hz, n_steps, n_commands, n_measurements, seed,
-                                  stroke_m, velocity_m_s, force_n, sensor_noise, perturb_plant]
+                                  stroke_m, velocity_m_s, force_n, sensor_noise, perturb]
+                                 (perturb: 0 = nominal plant, else the perturbation scale)
     ACK         target -> agent  [status, n_commands, n_measurements, rate_hz]
                                  status 0 ok, -1 counts mismatch, -2 not prepared, -3 bad packet
     COMMAND     agent -> target  the n_commands command values of step k (already limited)
@@ -376,7 +377,8 @@ class UdpRig:
             self.limits.velocity_m_s,
             self.limits.force_n,
             1.0 if options.get("sensor_noise", True) else 0.0,
-            1.0 if options.get("perturb_plant", False) else 0.0,
+            # the perturbation scale, 0 without perturbation (one slot: the protocol is unchanged)
+            float(options.get("perturb_scale", 1.0)) if options.get("perturb_plant") else 0.0,
         ]
         deadline = time.monotonic() + self.handshake_timeout_s
         ack = None

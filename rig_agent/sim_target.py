@@ -142,7 +142,11 @@ class SimTarget:
             if (n_c, n_m) != (len(self.rig.command_names), len(self.rig.measurement_names)):
                 self._ack(addr, pkt.sequence, AckStatus.COUNTS_MISMATCH)
                 return
-            options = {"sensor_noise": bool(v[8]), "perturb_plant": bool(v[9])}
+            options = {
+                "sensor_noise": bool(v[8]),
+                "perturb_plant": bool(v[9]),
+                "perturb_scale": float(v[9]) or 1.0,  # the slot carries the scale, 0 = off
+            }
             self.rig.prepare(
                 RigSetup(
                     case=KIND_CASE[self.kind],

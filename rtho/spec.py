@@ -151,6 +151,12 @@ class RTHSOptions(BaseModel):
     compensation: bool = True
     sensor_noise: bool = True
     perturb_plant: bool = False
+    perturb_scale: float = Field(
+        default=1.0,
+        gt=0.0,
+        le=4.0,
+        description="multiplies the plant's relative 1-sigma perturbations (with perturb_plant)",
+    )
     paced: bool = False
 
 

@@ -79,6 +79,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "compensation": True,
     "sensor_noise": True,
     "perturb_plant": False,
+    "perturb_scale": 1.0,  # x the plant's relative 1-sigma (rtho.rths.plants), with perturb_plant
     "gate": True,
     "lead_s": 0.0,  # ours: extra polynomial lead of the target (s)
     "kp_feedback": 0.0,  # ours: proportional feedback on the tracking error (-)
@@ -834,6 +835,7 @@ def _run_test(
             options={
                 "sensor_noise": bool(opts["sensor_noise"]),
                 "perturb_plant": bool(opts["perturb_plant"]),
+                "perturb_scale": float(opts["perturb_scale"]),
             },
         )
     )

@@ -56,9 +56,9 @@ Case 2, "sim-actuator-mr" (physics reference §5.1 form, §5.2 numbers, Merritt 
     benchmark's noise (1.6e-5 m and 2.2 N rms) and 18-bit quantisation; command saturation at
     the stroke (the benchmark's ±3.8 V mapped onto the stroke, ours).
 
-Model uncertainty: `perturb=True` draws the benchmark's relative 1σ for case 2 (a3 ± 39 %,
-β1 ± 0.78 %, β2 ± 3.3 %) and 2 % (ours) on each case-1 table parameter and story stiffness, from the
-test seed.
+Model uncertainty: `perturb=s` (s > 0; the RTHS option `perturb_plant` with `perturb_scale` s,
+default 1) draws s x the benchmark's relative 1σ for case 2 (a3 ± 39 %, β1 ± 0.78 %, β2 ± 3.3 %)
+and s x 2 % (ours) on each case-1 table parameter and story stiffness, from the test seed.
 """
 
 from __future__ import annotations
@@ -466,16 +466,20 @@ class TablePlant:
         seed: int,
         stroke_m: float,
         noise: bool = True,
-        perturb: bool = False,
+        perturb: float = 0.0,
     ) -> TablePlant:
-        """Plant at rate_hz with noise rows for n_steps (+ margin for the ramp-down)."""
+        """Plant at rate_hz with noise rows for n_steps (+ margin for the ramp-down).
+
+        `perturb` scales the parameters' relative 1σ (0: the nominal plant; True counts as 1).
+        """
         rng = np.random.default_rng([int(seed), 1])
         p = dict(TABLE_NOMINAL)
         story = (2810.0, 4080.0)  # seed study
         if perturb:
+            rel = 0.02 * float(perturb)  # 2 % 1σ (ours)
             for name in p:
-                p[name] *= 1.0 + 0.02 * rng.standard_normal()  # 2 % 1σ (ours)
-            story = tuple(k * (1.0 + 0.02 * rng.standard_normal()) for k in story)  # type: ignore[assignment]
+                p[name] *= 1.0 + rel * rng.standard_normal()
+            story = tuple(k * (1.0 + rel * rng.standard_normal()) for k in story)  # type: ignore[assignment]
         Ad, Bd, C, D = (m.copy() for m in _table_discrete(tuple(p.items()), story, int(rate_hz)))
         rows = n_steps + ramp_margin(rate_hz)
         nstd = np.array(
@@ -552,15 +556,18 @@ class ActuatorPlant:
         seed: int,
         stroke_m: float,
         noise: bool = True,
-        perturb: bool = False,
+        perturb: float = 0.0,
         tau_s: float | None = None,
     ) -> ActuatorPlant:
-        """Plant at rate_hz with noise rows for n_steps (+ ramp margin)."""
+        """Plant at rate_hz with noise rows for n_steps (+ ramp margin).
+
+        `perturb` scales the benchmark's relative 1σ (0: the nominal plant; True counts as 1).
+        """
         rng = np.random.default_rng([int(seed), 2])
         p = dict(ACTUATOR_NOMINAL)
         if perturb:
             for name, rel in ACTUATOR_SIGMA_REL.items():
-                p[name] = p[name] * (1.0 + rel * rng.standard_normal())
+                p[name] = p[name] * (1.0 + float(perturb) * rel * rng.standard_normal())
             p["a3"] = max(p["a3"], 0.1)
         vec = np.array([p[n] for n in ("a1b0", "a2", "a3", "beta1", "beta2", "m_e")])
         vec = np.append(vec, 1.0 / p["m_e"])  # p[6] = 1/m_e for the derivative kernel

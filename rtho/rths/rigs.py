@@ -141,10 +141,14 @@ class _SimRigBase:
         self.ring_index = np.zeros(1, dtype=np.int64)
         self.closed = False
 
-    def _options(self, setup: RigSetup) -> tuple[bool, bool]:
+    def _options(self, setup: RigSetup) -> tuple[bool, float]:
+        """(sensor noise?, perturbation scale: 0 without perturb_plant, else perturb_scale)."""
         noise = bool(setup.options.get("sensor_noise", self.sensor_noise))
         perturb = bool(setup.options.get("perturb_plant", self.perturb_plant))
-        return noise, perturb
+        scale = float(setup.options.get("perturb_scale", 1.0))
+        if not (math.isfinite(scale) and scale > 0.0):
+            raise ValueError(f"perturb_scale must be a finite number > 0, got {scale}")
+        return noise, scale if perturb else 0.0
 
     def _reset(self, setup: RigSetup, n_cmd: int) -> None:
         if not (isinstance(setup.rate_hz, int | np.integer) and setup.rate_hz > 0):

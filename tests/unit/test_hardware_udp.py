@@ -298,17 +298,19 @@ def test_udp_rig_against_sim_target_passes_the_rig_contract(kind: str) -> None:
 
 
 @pytest.mark.timeout(120)
-def test_sim_target_matches_the_in_process_plant() -> None:
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"sensor_noise": False, "perturb_plant": False},
+        # the perturbation and its scale cross the link in one PREPARE slot
+        {"sensor_noise": False, "perturb_plant": True, "perturb_scale": 0.5},
+    ],
+)
+def test_sim_target_matches_the_in_process_plant(options: dict) -> None:
     """The same commands give the same measurements through UDP as in-process (no noise)."""
     local = make_rig("sim-shake-table")
     limits = local.limits
-    setup = RigSetup(
-        case="two-story",
-        rate_hz=1024,
-        n_steps=200,
-        seed=11,
-        options={"sensor_noise": False, "perturb_plant": False},
-    )
+    setup = RigSetup(case="two-story", rate_hz=1024, n_steps=200, seed=11, options=options)
     t = np.arange(200) / 1024
     commands = [
         np.full(len(local.command_names), 0.2 * limits.stroke_m * np.sin(2 * np.pi * 2 * x))

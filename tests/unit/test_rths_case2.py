@@ -103,6 +103,32 @@ def test_perturbed_plant_is_seeded(record: GroundMotion) -> None:
     assert not np.array_equal(a.channels["measured_disp"], c.channels["measured_disp"])
 
 
+def test_perturb_scale_scales_the_plant_deviations() -> None:
+    from rtho.rths.plants import ACTUATOR_NOMINAL, ActuatorPlant
+
+    def deviation(scale: float) -> dict[str, float]:
+        p = ActuatorPlant.build(1024, 10, 7, 0.25, noise=False, perturb=scale).params
+        return {k: p[k] / ACTUATOR_NOMINAL[k] - 1.0 for k in ("a3", "beta1", "beta2")}
+
+    one, quarter = deviation(1.0), deviation(0.25)
+    assert all(abs(v) > 0.0 for v in one.values())
+    for k, v in one.items():  # the same draw, a quarter of the deviation
+        assert quarter[k] == pytest.approx(0.25 * v, rel=1e-12)
+    assert ActuatorPlant.build(1024, 10, 7, 0.25, noise=False, perturb=0.0).params == dict(
+        ACTUATOR_NOMINAL
+    )
+
+
+def test_perturb_scale_is_validated() -> None:
+    from pydantic import ValidationError
+
+    from rtho.spec import RTHSOptions
+
+    for bad in (0.0, -1.0, 5.0):
+        with pytest.raises(ValidationError, match="perturb_scale"):
+            RTHSOptions(perturb_plant=True, perturb_scale=bad)
+
+
 def test_actuator_substep_is_converged(record: GroundMotion, monkeypatch) -> None:
     """The RK4 base substep (1/2048 s, refined by the step-size control) is converged."""
     import rtho.rths.plants as plants

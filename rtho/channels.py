@@ -20,8 +20,10 @@ Two NPZ encodings, both lossless and both read by `from_npz_bytes`:
 
 from __future__ import annotations
 
+import functools
 import io
 import json
+import math
 import zipfile
 from dataclasses import dataclass, field
 
@@ -33,6 +35,48 @@ LOW_SUFFIX = "_low"  # compact form: a channel's low-order byte planes, stored, 
 
 class ChannelsFormatError(ValueError):
     """A channels file that cannot be read: truncated, corrupted or inconsistent."""
+
+
+@functools.lru_cache(maxsize=256)
+def _npy_header(header: bytes, version: tuple[int, int]) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """(shape, fortran_order, dtype) of one .npy header (its bytes after the magic and version),
+    parsed by numpy; cached, as a server sees the same few headers in every upload and numpy
+    parses each with `ast.literal_eval`."""
+    fp = io.BytesIO(header)
+    if version == (1, 0):
+        return np.lib.format.read_array_header_1_0(fp)
+    return np.lib.format.read_array_header_2_0(fp)
+
+
+def read_npy(raw: bytes) -> np.ndarray:
+    """The array in one .npy file's bytes, as numpy.load reads it (no pickles), without a copy.
+
+    The result is a read-only view of `raw`.
+    """
+    if raw[:6] != b"\x93NUMPY" or len(raw) < 10:
+        raise ChannelsFormatError("not a .npy entry")
+    version = (raw[6], raw[7])
+    if version == (1, 0):
+        size, start = int.from_bytes(raw[8:10], "little"), 10
+    elif version in ((2, 0), (3, 0)):
+        size, start = int.from_bytes(raw[8:12], "little"), 12
+    else:
+        raise ChannelsFormatError(f".npy version {version} is not supported")
+    end = start + size
+    if len(raw) < end:
+        raise ChannelsFormatError("truncated .npy header")
+    # version 3 differs from 2 only in the header's text encoding (utf-8), which numpy's
+    # parser for 2.0 handles for the ASCII headers that numeric arrays have
+    shape, fortran, dtype = _npy_header(raw[8:end], (1, 0) if version == (1, 0) else (2, 0))
+    if dtype.hasobject:
+        raise ChannelsFormatError("object arrays are not allowed")
+    count = math.prod(shape)
+    if len(raw) - end != count * dtype.itemsize:
+        raise ChannelsFormatError(
+            f".npy entry holds {len(raw) - end} data bytes, its header says {count * dtype.itemsize}"
+        )
+    flat = np.frombuffer(raw, dtype=dtype, count=count, offset=end)
+    return flat.reshape(shape[::-1]).T if fortran else flat.reshape(shape)
 
 
 @dataclass
@@ -136,19 +180,28 @@ class Channels:
     def from_npz_bytes(cls, blob: bytes) -> Channels:
         """Read `to_npz_bytes` output; raise ChannelsFormatError on anything malformed."""
         try:
-            with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
-                meta = json.loads(bytes(npz[META_KEY]).decode())
+            with zipfile.ZipFile(io.BytesIO(blob)) as zf:
+                names = set(zf.namelist())
+
+                def entry(key: str) -> np.ndarray:
+                    if key + ".npy" not in names:
+                        raise KeyError(f"{key} is not a file in the archive")
+                    return read_npy(zf.read(key + ".npy"))
+
+                meta = json.loads(entry(META_KEY).tobytes().decode())
                 dt = float(meta["dt"])
                 order = list(meta["order"])
                 encoding = dict(meta.get("encoding") or {})
                 out = cls(dt=dt)
                 for i, name in enumerate(order):
                     key = f"ch_{i}"
-                    values = np.array(npz[key])
+                    values = entry(key)
                     if key in encoding:
                         if encoding[key].get("low_planes"):
-                            values = np.concatenate([np.array(npz[key + LOW_SUFFIX]), values])
+                            values = np.concatenate([entry(key + LOW_SUFFIX), values])
                         values = cls._unshuffle(values, str(encoding[key]["shuffle"]))
+                    else:
+                        values = values.copy()  # writable, not a view of the upload
                     out.add(name, values, str(meta["units"][name]))
         except ChannelsFormatError:
             raise

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from rtho.channels import META_KEY, Channels, ChannelsFormatError
+from rtho.channels import META_KEY, Channels, ChannelsFormatError, read_npy
 
 
 def _channels() -> Channels:
@@ -69,3 +69,48 @@ def test_a_truncated_shuffled_channel_is_a_format_error() -> None:
         Channels.from_npz_bytes(buf.getvalue())
     with pytest.raises(ChannelsFormatError):
         Channels.plain_npz(b"not a zip file")
+
+
+@pytest.mark.parametrize(
+    "array",
+    [
+        np.arange(7, dtype=np.float32),
+        np.arange(5, dtype=">f8"),  # big-endian
+        np.arange(12, dtype=np.int16).reshape(3, 4),
+        np.asfortranarray(np.arange(12, dtype=np.float64).reshape(3, 4)),
+        np.zeros(0, dtype=np.uint8),
+    ],
+)
+@pytest.mark.parametrize("version", [(1, 0), (2, 0)])
+def test_read_npy_matches_numpy(array: np.ndarray, version: tuple[int, int]) -> None:
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, array, version=version)
+    got = read_npy(buf.getvalue())
+    expected = np.load(io.BytesIO(buf.getvalue()))
+    assert got.dtype == expected.dtype and got.shape == expected.shape
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_read_npy_refuses_what_numpy_load_would_not_read_safely() -> None:
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, np.arange(4.0))
+    raw = buf.getvalue()
+    with pytest.raises(ChannelsFormatError, match="data bytes"):
+        read_npy(raw[:-8])  # truncated data
+    with pytest.raises(ChannelsFormatError, match=r"not a \.npy"):
+        read_npy(b"PK" + raw[2:])
+    with pytest.raises(ChannelsFormatError, match="truncated"):
+        read_npy(raw[:20])
+    pickled = io.BytesIO()
+    np.lib.format.write_array(pickled, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(ChannelsFormatError, match="object"):
+        read_npy(pickled.getvalue())
+
+
+def test_a_damaged_archive_is_a_format_error() -> None:
+    ch = Channels(dt=0.01)
+    ch.add("acc_base", np.linspace(0.0, 1.0, 64), "m/s^2")
+    blob = bytearray(ch.to_npz_bytes(compact=True))
+    blob[len(blob) // 2] ^= 0xFF  # one flipped byte: the zip's CRC or the deflate stream fails
+    with pytest.raises(ChannelsFormatError):
+        Channels.from_npz_bytes(bytes(blob))

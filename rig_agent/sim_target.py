@@ -147,15 +147,20 @@ class SimTarget:
                 "perturb_plant": bool(v[9]),
                 "perturb_scale": float(v[9]) or 1.0,  # the slot carries the scale, 0 = off
             }
-            self.rig.prepare(
-                RigSetup(
-                    case=KIND_CASE[self.kind],
-                    rate_hz=rate,
-                    n_steps=n_steps,
-                    seed=seed,
-                    options=options,
+            try:
+                self.rig.prepare(
+                    RigSetup(
+                        case=KIND_CASE[self.kind],
+                        rate_hz=rate,
+                        n_steps=n_steps,
+                        seed=seed,
+                        options=options,
+                    )
                 )
-            )
+            except ValueError as exc:  # e.g. a negative perturbation scale: refuse, stay up
+                log.warning("refused PREPARE from %s: %s", addr, exc)
+                self._ack(addr, pkt.sequence, AckStatus.BAD_PACKET)
+                return
             self.prepared, self.running, self.next_step, self.cached = True, True, 0, None
             self.last_cmd = np.zeros(n_c)
             self.rate_hz = rate

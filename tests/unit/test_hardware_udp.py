@@ -403,3 +403,23 @@ def test_sim_target_rules_hold_missing_steps_cache_repeats_drop_stale() -> None:
     assert sock.sent[-1].values[0] == AckStatus.COUNTS_MISMATCH
     with pytest.raises(ValueError, match="--drop"):
         parse_drop_spec("1,x-")
+
+
+@pytest.mark.timeout(60)
+def test_sim_target_refuses_a_bad_perturbation_scale_and_stays_up() -> None:
+    twin = make_rig("sim-shake-table")
+    limits, n_c, n_m = twin.limits, len(twin.command_names), len(twin.measurement_names)
+    twin.close()
+    head = [1024, 10, n_c, n_m, 1, limits.stroke_m, limits.velocity_m_s, limits.force_n, 0.0]
+    with sim_target("sim-shake-table") as port:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.settimeout(5.0)
+        try:
+            for seq, perturb in ((1, -2.0), (2, 0.5)):  # a negative scale, then a good one
+                sock.sendto(pack(PacketType.PREPARE, seq, 0, [*head, perturb]), ("127.0.0.1", port))
+                ack = unpack(sock.recv(4096))
+                assert ack.type is PacketType.ACK and ack.sequence == seq
+                expected = AckStatus.BAD_PACKET if perturb < 0 else AckStatus.OK
+                assert int(ack.values[0]) == expected
+        finally:
+            sock.close()

@@ -144,7 +144,7 @@ BO_SETTINGS: dict[str, dict[str, Any]] = {
 #: rths mode: a test scatters (see RTHS_OPTIONS), so BO uses its noise-aware rules (EI on the
 #: objective's own posterior, the lowest posterior mean as incumbent and as the reported design)
 #: and knows the scatter (`noise_sd`: the relative sd of 20 tests of the model's optimum, measured
-#: before the studies as a lab measures its rig's repeatability; `_NOISE_SD`)
+#: before the studies as a lab measures its rig's repeatability; `noise_sd`)
 BO_RTHS_SETTINGS: dict[str, Any] = {"noise_aware": True}
 #: rths mode, seeded BO on case 2: the tests go to the model's error around the model's answer
 #: (the optimizer's `local_start`: the OPT-SIM optimum and 2 d = 4 more points in the trust region
@@ -317,7 +317,6 @@ class Evaluator:
 _EVALUATORS: dict[tuple[str, str], Evaluator] = {}
 _OPTIMA: dict[str, dict[str, Any]] = {}
 _RTHS_OPTIMA: dict[str, dict[str, Any]] = {}  # rths mode: the dense grid of the measured objective
-_NOISE_SD: dict[str, float] = {}  # rths mode: a test's relative scatter, measured (BO's noise_sd)
 
 
 def _evaluator(case: str, mode: str) -> Evaluator:
@@ -633,6 +632,11 @@ def reference_optimum(case: str, mode: str, pool: Any, refresh: bool) -> dict[st
 # --- one method, one seed -----------------------------------------------------------------------
 
 
+def noise_sd(scatter: dict[str, Any]) -> float:
+    """BO's `noise_sd` from a `repeatability` measurement: a test's relative sd."""
+    return round(float(scatter["sd_pct"]) / 100.0, 4)
+
+
 def method_settings(
     case: str, method: str, optimum: dict[str, Any] | None, mode: str = "numerical"
 ) -> tuple[str, dict]:
@@ -642,8 +646,9 @@ def method_settings(
     settings = dict(BO_SETTINGS[case])
     if mode == "rths":
         settings.update(BO_RTHS_SETTINGS)
-        if case in _NOISE_SD:
-            settings["noise_sd"] = _NOISE_SD[case]
+        scatter = _RTHS_OPTIMA.get(case, {}).get("scatter_at_model_optimum")
+        if scatter is not None:
+            settings["noise_sd"] = noise_sd(scatter)
     if method == "bo_seeded":
         assert optimum is not None
         settings.update(BO_SEEDED_SETTINGS[case])
@@ -890,7 +895,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                 # what a lab measures before its campaign: the scatter at the model's optimum
                 scatter = repeatability(case, optima[case]["best_params"])
                 rths_optima[case]["scatter_at_model_optimum"] = scatter
-                _NOISE_SD[case] = round(scatter["sd_pct"] / 100.0, 4)
         _RTHS_OPTIMA.update(rths_optima)
     t_ref = time.perf_counter() - started
     if args.reference_only:

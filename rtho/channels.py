@@ -24,6 +24,7 @@ import functools
 import io
 import json
 import math
+import struct
 import zipfile
 from dataclasses import dataclass, field
 
@@ -31,6 +32,9 @@ import numpy as np
 
 META_KEY = "__meta__"
 LOW_SUFFIX = "_low"  # compact form: a channel's low-order byte planes, stored, not deflated
+#: most entries a channels file may hold (meta + two per channel for 64 channels; our choice)
+MAX_ENTRIES = 129
+_EOCD = b"PK\x05\x06"  # zip end-of-central-directory signature (PKWARE APPNOTE 4.3.16)
 
 
 class ChannelsFormatError(ValueError):
@@ -77,6 +81,33 @@ def read_npy(raw: bytes) -> np.ndarray:
         )
     flat = np.frombuffer(raw, dtype=dtype, count=count, offset=end)
     return flat.reshape(shape[::-1]).T if fortran else flat.reshape(shape)
+
+
+def _check_zip_bounds(blob: bytes) -> None:
+    """Refuse a zip before parsing it if it has too many entries (read from the end record,
+    so a central directory of millions of tiny entries is never parsed)."""
+    at = blob.rfind(_EOCD, max(0, len(blob) - 22 - 0xFFFF))
+    if at < 0 or len(blob) < at + 22:
+        raise ChannelsFormatError("not a valid channels file: no zip end record")
+    (entries,) = struct.unpack_from("<H", blob, at + 10)
+    if entries > MAX_ENTRIES:  # 0xFFFF (zip64) included: far beyond what a test writes
+        raise ChannelsFormatError(f"the file has {entries} entries, at most {MAX_ENTRIES} allowed")
+
+
+def _check_declared_sizes(zf: zipfile.ZipFile, max_bytes: int | None) -> None:
+    """Refuse before inflating anything when the entries declare more than `max_bytes`.
+
+    zipfile never inflates an entry past its declared size (and checks the CRC), so with this
+    check an upload costs at most `max_bytes` of memory, however well it compresses.
+    """
+    if max_bytes is None:
+        return
+    declared = sum(info.file_size for info in zf.infolist())
+    if declared > max_bytes:
+        raise ChannelsFormatError(
+            f"the file's entries inflate to {declared} bytes, more than the {max_bytes} "
+            "bytes this test's channels can hold"
+        )
 
 
 @dataclass
@@ -177,10 +208,16 @@ class Channels:
         return planes.T.copy().view(dtype).ravel().astype(dtype.newbyteorder("="), copy=False)
 
     @classmethod
-    def from_npz_bytes(cls, blob: bytes) -> Channels:
-        """Read `to_npz_bytes` output; raise ChannelsFormatError on anything malformed."""
+    def from_npz_bytes(cls, blob: bytes, max_bytes: int | None = None) -> Channels:
+        """Read `to_npz_bytes` output; raise ChannelsFormatError on anything malformed.
+
+        `max_bytes` bounds what the file may inflate to (checked on the declared sizes before
+        any entry is inflated); channels must be numbers (float, int or uint).
+        """
+        _check_zip_bounds(blob)
         try:
             with zipfile.ZipFile(io.BytesIO(blob)) as zf:
+                _check_declared_sizes(zf, max_bytes)
                 names = set(zf.namelist())
 
                 def entry(key: str) -> np.ndarray:
@@ -202,7 +239,11 @@ class Channels:
                         values = cls._unshuffle(values, str(encoding[key]["shuffle"]))
                     else:
                         values = values.copy()  # writable, not a view of the upload
-                    out.add(name, values, str(meta["units"][name]))
+                    if values.dtype.kind not in "fiu":
+                        raise ChannelsFormatError(
+                            f"channel {name!r} has dtype {values.dtype.str!r}, not a number"
+                        )
+                    out.add(str(name), values, str(meta["units"][name]))
         except ChannelsFormatError:
             raise
         except Exception as exc:  # zip, json, key and shape errors all mean a bad file

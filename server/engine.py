@@ -56,6 +56,7 @@ import logging
 import math
 import secrets
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 import numpy as np
@@ -112,6 +113,28 @@ _AGENT_BEAT_OWN = (
 _AGENT_OWNER = select(_AGENTS.c.user_id).where(_AGENTS.c.id == bindparam("aid"))
 _TEST_STUDY = select(_TESTS.c.study_id).where(_TESTS.c.id == bindparam("tid"))
 _TEST_LEASE = select(_TESTS.c.status, _TESTS.c.lease_token).where(_TESTS.c.id == bindparam("tid"))
+# an upload's checks before its channels are decoded: the lease, the holder, the prior result
+_UPLOAD_CHECK = (
+    select(
+        _TESTS.c.id,
+        _TESTS.c.study_id,
+        _TESTS.c.status,
+        _TESTS.c.lease_token,
+        _TESTS.c.record_id,
+        _AGENTS.c.user_id.label("owner"),
+        _RESULTS.c.lease_token.label("result_token"),
+    )
+    .select_from(
+        _TESTS.outerjoin(_AGENTS, _AGENTS.c.id == _TESTS.c.agent_id).outerjoin(
+            _RESULTS, _RESULTS.c.test_id == _TESTS.c.id
+        )
+    )
+    .where(_TESTS.c.id == bindparam("tid"))
+)
+#: most channels a test's file may hold, for the decoding bound (our choice: case 2 logs 22)
+MAX_CHANNELS = 64
+#: slack of that bound: samples beyond the record's duration, and bytes of meta and headers
+SAMPLE_MARGIN_S, BYTE_MARGIN = 1.0, 1 << 20
 _UNFINISHED = (
     select(_TESTS.c.id)
     .where(
@@ -165,6 +188,12 @@ class StudyNotFound(EngineError):
     """No such study (HTTP 404)."""
 
     status = 404
+
+
+class AgentNameTaken(EngineError):
+    """The agent name (and rig kind) is registered by another token (HTTP 409)."""
+
+    status = 409
 
 
 # -- JSON that survives PostgreSQL (no NaN / Infinity in json columns) -------------------------
@@ -624,7 +653,19 @@ class Engine:
         self.bus.notify()
 
     def startup(self) -> None:
-        """On server start: recover expired leases and reconcile every active study."""
+        """On server start: give every live lease one lease period (the start-up grace), then
+        recover what is due and reconcile every active study.
+
+        While the server was down no heartbeat or result could arrive, so the holders' leases
+        ran out through no fault of theirs. Their agents deliver from their outboxes when the
+        server answers again (their retry backoff is shorter than a lease), so re-queuing at
+        once would hand finished tests to other agents first and refuse the holders' results.
+        """
+        with self.db.begin() as conn:
+            until = utcnow() + timedelta(seconds=self.settings.lease_seconds)
+            extended = queue.extend_live_leases(conn, until)
+        if extended:
+            log.info("start-up grace: %d live leases extended to %s", extended, until)
         self.recover()
         with self.db.read_session() as session:
             ids = list(session.execute(select(Study.id).where(Study.status.in_(ACTIVE))).scalars())
@@ -655,11 +696,20 @@ class Engine:
     def register_agent(
         self, name: str, rig_kind: str, capabilities: dict[str, Any], user_id: int | None
     ) -> int:
-        """Register (or re-register) an agent; the same name and rig kind keep their id."""
+        """Register (or re-register) an agent; the same token, name and rig kind keep their id.
+
+        An agent is bound to the token that registered it: another agent token naming it gets
+        `AgentNameTaken` (409), so no token can take over another's agent id and tests.
+        """
         with self.db.session() as session:
             agent = session.execute(
                 select(Agent).where(Agent.name == name, Agent.rig_kind == rig_kind)
             ).scalar_one_or_none()
+            if agent is not None and user_id is not None and agent.user_id not in (None, user_id):
+                raise AgentNameTaken(
+                    f"agent name {name!r} ({rig_kind}) is registered by another token; "
+                    "choose another name"
+                )
             if agent is None:
                 agent = Agent(
                     name=name,
@@ -671,7 +721,7 @@ class Engine:
                 session.add(agent)
             else:
                 agent.capabilities = capabilities
-                agent.user_id = user_id
+                agent.user_id = agent.user_id if user_id is None else user_id
             agent.last_heartbeat_at = utcnow()
             session.flush()
             emit(
@@ -891,8 +941,32 @@ class Engine:
         self.bus.notify()
         return {"test_id": test_id, "status": status}
 
-    def verify_upload(self, meta: dict[str, Any], blob: bytes) -> Upload:
-        """Check the checksum and the channels file and recompute the metrics (no DB)."""
+    def release_unsent(self, test_id: int, lease_token: str) -> None:
+        """Take back a claim whose answer never reached its agent (it hung up while waiting):
+        the test is queued again at once with its attempt refunded, never held by nobody."""
+        with self.db.session() as session:
+            study = self._lock_study(session, self._study_of(session, test_id))
+            test = queue.get_test(session, test_id, for_update=True)
+            if test.status != queue.CLAIMED or test.lease_token != lease_token:
+                return  # already moved on (re-queued, revived or finished)
+            queue.release(test, lease_token, refund_attempt=True, cancel=False)
+            emit(
+                session,
+                "test.released",
+                study.id,
+                {"test_id": test.id, "reason": "the agent hung up before the claim's answer"},
+            )
+            self._settle(session, study)
+        self.bus.notify()
+
+    def verify_upload(
+        self, meta: dict[str, Any], blob: bytes, max_bytes: int | None = None
+    ) -> Upload:
+        """Check the checksum and the channels file and recompute the metrics (no DB).
+
+        Every result but an interruption must carry a readable channels file (an aborted
+        test's partial record is kept and served like any other); `max_bytes` bounds what it
+        may inflate to (`upload_budget`)."""
         digest = hashlib.sha256(blob).hexdigest()
         claimed = meta.get("channels_sha256")
         if not claimed:
@@ -907,16 +981,21 @@ class Engine:
         if status not in ("completed", "aborted", "refused", "interrupted"):
             raise queue.BadResult("meta.status must be completed, aborted, refused or interrupted")
         metrics: dict[str, Any] = {}
+        if status == "interrupted":
+            return Upload(meta=meta, blob=blob, metrics=metrics, sha256=digest)
+        try:
+            channels = Channels.from_npz_bytes(blob, max_bytes)
+        except ChannelsFormatError as exc:
+            raise queue.BadResult(f"channels: {exc}") from exc
         if status == "completed":
             try:
-                channels = Channels.from_npz_bytes(blob)
                 if channels.n_samples == 0:
                     raise ValueError("the file holds no samples")
                 for name, values in channels.data.items():
                     if not np.all(np.isfinite(values)):
                         raise ValueError(f"channel {name!r} has non-finite samples")
                 metrics = json_safe(test_metrics(channels, compiled=False))
-            except (ChannelsFormatError, ValueError, KeyError) as exc:
+            except (ValueError, KeyError) as exc:
                 raise queue.BadResult(f"channels: {exc}") from exc
         return Upload(meta=meta, blob=blob, metrics=metrics, sha256=digest)
 
@@ -947,8 +1026,38 @@ class Engine:
         user_id: int | None = None,
         claim_next: int | None = None,
     ) -> dict[str, Any]:
-        """`verify_upload` then `upload_result` (the API's path: one worker-thread hop)."""
-        return self.upload_result(test_id, self.verify_upload(meta, blob), user_id, claim_next)
+        """`check_upload`, `verify_upload` then `upload_result` (the API's path: one
+        worker-thread hop). The test, its holder and the lease are checked before the channels
+        are decoded, and decoding is bounded by what the test can hold."""
+        budget = self.check_upload(test_id, str(meta.get("lease_token") or ""), user_id)
+        return self.upload_result(
+            test_id, self.verify_upload(meta, blob, budget), user_id, claim_next
+        )
+
+    def check_upload(self, test_id: int, lease_token: str, user_id: int | None) -> int:
+        """Refuse an upload that could not be accepted (404 / 403 / 409) before anything is
+        decoded; returns the most bytes the test's channels may inflate to.
+
+        That bound is the record's duration at the study's rate (plus `SAMPLE_MARGIN_S`) times
+        `MAX_CHANNELS` float64 channels, plus `BYTE_MARGIN`. `upload_result` checks the lease
+        again under the test's row lock.
+        """
+        with self.db.begin_read() as conn:
+            row = conn.execute(_UPLOAD_CHECK, {"tid": test_id}).first()
+            if row is None:
+                raise queue.NotFound(f"test {test_id} not found")
+            self._check_owner(row, row.owner, user_id, lease_token)
+            if row.status == queue.DONE:
+                if row.result_token is None or not secrets.compare_digest(
+                    row.result_token, lease_token
+                ):
+                    raise queue.LeaseError(f"test {test_id} already has a result (another lease)")
+            else:
+                queue.check_lease(row, lease_token, allow_requeued=True)
+            rate_hz = self._job_fields(conn, row.study_id)["rate_hz"]
+        record = self.record_samples(row.record_id)
+        samples = math.ceil((record.header["n_samples"] * record.dt + SAMPLE_MARGIN_S) * rate_hz)
+        return samples * MAX_CHANNELS * 8 + BYTE_MARGIN
 
     def upload_result(
         self,

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, Protocol
 
-from sqlalchemy import Connection, Row, bindparam, insert, select, update
+from sqlalchemy import Connection, Row, bindparam, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from server.models import Agent, Result, Study, TestJob, utcnow
@@ -214,7 +214,8 @@ class LeaseHolder(Protocol):
     lease_token: str | None
 
 
-def _check_lease(test: LeaseHolder, lease_token: str, allow_requeued: bool = False) -> None:
+def check_lease(test: LeaseHolder, lease_token: str, allow_requeued: bool = False) -> None:
+    """Refuse (LeaseError, 409) a token that is not the test's current lease."""
     ok_status = test.status == CLAIMED or (allow_requeued and test.status == QUEUED)
     if not ok_status or test.lease_token is None:
         raise LeaseError(
@@ -233,7 +234,7 @@ def heartbeat(
     With `revive`, a test re-queued after its lease expired but not re-claimed since is claimed
     again by the same holder (same token).
     """
-    _check_lease(test, lease_token, allow_requeued=revive)
+    check_lease(test, lease_token, allow_requeued=revive)
     now = utcnow()
     if test.status == QUEUED:
         test.status = CLAIMED
@@ -251,7 +252,7 @@ def release(test: TestJob, lease_token: str, *, refund_attempt: bool, cancel: bo
 
     A test already re-queued by lease expiry (token still current) is simply released.
     """
-    _check_lease(test, lease_token, allow_requeued=True)
+    check_lease(test, lease_token, allow_requeued=True)
     if test.status == QUEUED:
         refund_attempt = False  # the expiry already put it back; its claim stays counted
     test.status = CANCELLED if cancel else QUEUED
@@ -299,7 +300,7 @@ def accept_result(
         raise LeaseError(
             f"test {test.id} already has a result (from another lease or with different channels)"
         )
-    _check_lease(test, token, allow_requeued=True)
+    check_lease(test, token, allow_requeued=True)
     sha = store_blob(blob, digest)
     now = utcnow()
     conn.execute(
@@ -321,6 +322,25 @@ def accept_result(
     )
     conn.execute(_MARK_DONE, {"tid": test.id, "sha": sha, "now": now})
     return False
+
+
+def extend_live_leases(conn: Connection, until: datetime) -> int:
+    """Give every claimed test a lease until at least `until` (the start-up grace); returns
+    how many leases were extended.
+
+    A server that was down could not take heartbeats or results, so the holders' leases ran
+    out through no fault of theirs; their agents retry from their outboxes within a lease
+    period, and re-queuing at once would hand those tests to other agents first.
+    """
+    result = conn.execute(
+        update(_TESTS)
+        .where(
+            _TESTS.c.status == CLAIMED,
+            or_(_TESTS.c.lease_expires_at.is_(None), _TESTS.c.lease_expires_at < until),
+        )
+        .values(lease_expires_at=until)
+    )
+    return int(result.rowcount or 0)
 
 
 def expired_study_ids(session: Session, now: datetime | None = None) -> list[int]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, Field
 from sqlalchemy import select
@@ -74,6 +74,7 @@ CLAIM_POLL_S = 0.25
 
 @router.post("/{agent_id}/claim", response_model=None)
 async def claim(
+    request: Request,
     agent_id: DbId,
     principal: AgentPrincipal,
     state: State,
@@ -84,14 +85,22 @@ async def claim(
     With `wait` the answer waits up to that many seconds for a test (a new generation, a
     re-queued test, a resumed study), so idle agents start the next test at once instead of
     polling. It wakes on this process's commits and looks every 0.25 s for other processes'.
+
+    A claim whose agent hung up before the answer is taken back at once (`release_unsent`),
+    so no test is ever held by nobody until its lease runs out.
     """
     deadline = time.monotonic() + wait
     job = await run_in_threadpool(state.engine.claim, agent_id, principal.user_id)
     while job is None and (left := deadline - time.monotonic()) > 0:
         await state.bus.wait(min(CLAIM_POLL_S, left))
+        if await request.is_disconnected():
+            return Response(status_code=204)  # nobody to hand a test to
         if await run_in_threadpool(state.engine.has_work, agent_id):
             job = await run_in_threadpool(state.engine.claim, agent_id, principal.user_id)
     if job is None:
+        return Response(status_code=204)
+    if await request.is_disconnected():
+        await run_in_threadpool(state.engine.release_unsent, job["test_id"], job["lease_token"])
         return Response(status_code=204)
     # already JSON-safe (plain floats and strings): skip FastAPI's per-element jsonable_encoder
     return JSONResponse(job)

@@ -74,6 +74,9 @@ export async function request(method, path, { json, form, query } = {}) {
 
 export const api = {
   me: () => request("GET", "/api/me"),
+  // sign in: the server sets an HttpOnly cookie that the event stream and links authenticate with
+  signIn: () => request("POST", "/api/session"),
+  signOut: () => request("DELETE", "/api/session"),
   studies: () => request("GET", "/api/studies"),
   study: (id) => request("GET", `/api/studies/${id}`),
   createStudy: (spec) => request("POST", "/api/studies", { json: spec }),

@@ -27,7 +27,7 @@ async function loadSession() {
     return;
   }
   try {
-    session.me = await api.me();
+    session.me = await api.signIn(); // {name, role}, and the cookie for the event stream
   } catch (err) {
     session.me = null;
     if (err instanceof ApiError && err.status === 401) setToken("");
@@ -90,6 +90,7 @@ async function onSignedIn(token) {
 }
 
 function signOut() {
+  if (getToken()) api.signOut().catch(() => {}); // a revoked token cannot clear it: harmless
   setToken("");
   session.me = null;
   updateChrome();

@@ -1,8 +1,10 @@
 """The FastAPI application factory: `create_app(settings)`; no module-level engine or app.
 
 It opens the database (refusing a stale schema with a message naming `rtho db upgrade`), wires
-the routers, the body-size limit (413, from Content-Length and while reading), CORS (closed unless
-RTHO_CORS_ORIGINS lists origins), the static dashboard (`frontend/` at `/`, assets at `/static/`)
+the routers, the body-size limit (413, from Content-Length and while reading), authentication of
+writes before their body is read (401), the edge checks of every request (`server.api.checks`:
+422 on NUL / NaN / inf), CORS (closed unless RTHO_CORS_ORIGINS lists origins), access-log
+redaction of query secrets (`server.access_log`), the static dashboard (`frontend/` at `/`, assets at `/static/`)
 and Plotly.js from the installed plotly package at `/static/plotly.min.js`. The lifespan recovers
 expired leases and reconciles every active study at start, then keeps recovering leases every
 `recover_seconds` in a background task.
@@ -17,7 +19,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -26,8 +28,10 @@ from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import server
+from server import access_log
 from server.api import ROUTERS
-from server.api.deps import AppState, AuthCache, RateLimiter
+from server.api.checks import edge_checks
+from server.api.deps import AppState, AuthBeforeBodyMiddleware, AuthCache, RateLimiter
 from server.blobs import BlobError, BlobStore
 from server.config import Settings
 from server.db import Database, check_schema
@@ -124,11 +128,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await task
             db.dispose()
 
+    access_log.install()
     app = FastAPI(
         title="RTHO",
         version=server.__version__,
         lifespan=lifespan,
         description="Real-time hybrid optimization: studies, tests and rig agents.",
+        dependencies=[Depends(edge_checks)],
     )
     app.state.rtho = state
     for router in ROUTERS:
@@ -181,6 +187,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.mount("/static", StaticFiles(directory=frontend, check_dir=False), name="static")
 
+    app.add_middleware(AuthBeforeBodyMiddleware, state=state)  # inside CORS and the size limit
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

@@ -3,7 +3,7 @@
 // GET /api/events (server-sent events) and re-reads only the parts an event affects; a slow
 // poll runs only while the stream is down.
 
-import { api, getToken } from "../api.js";
+import { api } from "../api.js";
 import { canOperate } from "../session.js";
 import { brief, confirmDialog, el, emptyNote, fmt, fmtTime, plot, plotBox, showMessage } from "../ui.js";
 import { bestObjective, statusBadge } from "./studies.js";
@@ -409,7 +409,8 @@ export async function renderStudy(view, idText) {
 
   function connect() {
     // after_id resumes exactly after the last event seen (EventSource also sends Last-Event-ID).
-    const url = `/api/events?study_id=${id}&after_id=${lastEventId}&token=${encodeURIComponent(getToken())}`;
+    // authenticated by the session cookie set at sign-in: no token in the URL (or the logs)
+    const url = `/api/events?study_id=${id}&after_id=${lastEventId}`;
     source = new EventSource(url);
     source.addEventListener("open", () => {
       streamState.textContent = "live";

@@ -2,10 +2,20 @@
 
 from __future__ import annotations
 
-from server.api import agents, events, identifications, records, studies, tests, tokens
+from server.api import (
+    agents,
+    events,
+    identifications,
+    records,
+    session,
+    studies,
+    tests,
+    tokens,
+)
 
 ROUTERS = [
     tokens.router,
+    session.router,
     studies.router,
     tests.router,
     records.router,

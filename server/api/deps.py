@@ -1,4 +1,5 @@
-"""Shared FastAPI dependencies: app state, bearer-token authentication, roles, rate limit."""
+"""Shared FastAPI dependencies: app state, bearer-token authentication (and the middleware that
+authenticates writes before their body is read), roles, rate limit."""
 
 from __future__ import annotations
 
@@ -13,8 +14,12 @@ from typing import Annotated, Any
 from fastapi import Depends, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import Headers
+from starlette.requests import cookie_parser
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from server.auth import Principal, allows, authenticate
 from server.blobs import BlobStore
@@ -113,14 +118,72 @@ def _lookup(state: AppState, token: str) -> Principal | None:
         return authenticate(session, token)
 
 
-def _token_of(request: Request) -> str | None:
-    header = request.headers.get("authorization", "")
+#: the dashboard's sign-in cookie (POST /api/session): EventSource and plain links cannot set
+#: headers, and a token in a URL ends up in access logs and browser history
+SESSION_COOKIE = "rtho_session"
+_READ_METHODS = ("GET", "HEAD")
+
+
+def token_of(headers: Headers, method: str) -> str | None:
+    """The bearer token of a request; reads (GET, HEAD) also take the session cookie.
+
+    The cookie never authorises a write, so a page on another site cannot act with it (and it
+    is SameSite=Strict besides). No token is ever read from the URL.
+    """
+    header = headers.get("authorization", "")
     if header.lower().startswith("bearer "):
         return header[7:].strip()
-    if request.method == "GET":
-        # EventSource and plain download links cannot set headers.
-        return request.query_params.get("token")
+    if method in _READ_METHODS:
+        return cookie_parser(headers.get("cookie", "")).get(SESSION_COOKIE) or None
     return None
+
+
+async def resolve(state: AppState, token: str) -> Principal | None:
+    """The principal of `token` (cached; a lookup runs in the thread pool), or None."""
+    principal = state.auth_cache.get(token)
+    if principal is None:
+        principal = await run_in_threadpool(_lookup, state, token)
+        if principal is not None:
+            state.auth_cache.put(token, principal)
+    return principal
+
+
+def _unauthorized(token: str | None) -> HTTPException:
+    why = "invalid or revoked token" if token else "missing bearer token"
+    return HTTPException(
+        401, f"{why} (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"}
+    )
+
+
+class AuthBeforeBodyMiddleware:
+    """Authenticate API writes before their body is read: a write without a valid token is
+    answered 401 at once, however large its body (the principal is kept for `require`)."""
+
+    def __init__(self, app: ASGIApp, state: AppState) -> None:
+        self.app = app
+        self.state = state
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        method = scope.get("method", "")
+        if (
+            scope["type"] != "http"
+            or method in (*_READ_METHODS, "OPTIONS")
+            or not scope.get("path", "").startswith("/api/")
+        ):
+            await self.app(scope, receive, send)
+            return
+        token = token_of(Headers(scope=scope), method)
+        principal = await resolve(self.state, token) if token else None
+        if principal is None:
+            exc = _unauthorized(token)
+            response = JSONResponse({"detail": exc.detail}, 401, headers=exc.headers)
+            await response(scope, receive, send)
+            return
+        scope.setdefault("state", {})[_PRINCIPAL] = principal
+        await self.app(scope, receive, send)
+
+
+_PRINCIPAL = "rtho_principal"
 
 
 def require(role: str) -> Callable[..., Awaitable[Principal]]:
@@ -130,22 +193,12 @@ def require(role: str) -> Callable[..., Awaitable[Principal]]:
         request: Request, state: Annotated[AppState, Depends(get_state)]
     ) -> Principal:
         # async: a cached token costs no worker-thread hop; a lookup runs in the thread pool
-        token = _token_of(request)
-        if not token:
-            raise HTTPException(
-                401,
-                "missing bearer token (Authorization: Bearer <token>)",
-                headers={"WWW-Authenticate": "Bearer"},
-            )
-        principal = state.auth_cache.get(token)
+        principal = request.scope.get("state", {}).get(_PRINCIPAL)  # a write: checked already
         if principal is None:
-            principal = await run_in_threadpool(_lookup, state, token)
-            if principal is not None:
-                state.auth_cache.put(token, principal)
-        if principal is None:
-            raise HTTPException(
-                401, "invalid or revoked token", headers={"WWW-Authenticate": "Bearer"}
-            )
+            token = token_of(request.headers, request.method)
+            principal = await resolve(state, token) if token else None
+            if principal is None:
+                raise _unauthorized(token)
         wait = state.limiter.check(principal.token_id)
         if wait is not None:
             raise HTTPException(

@@ -14,6 +14,7 @@ from sqlalchemy import select
 
 from rtho.catalog import catalog_entries, catalog_ids, load_record
 from rtho.ground_motions import RecordFormatError, read_record
+from server.api.checks import check_filename, check_json
 from server.api.deps import Operator, State, Viewer, ViewerOrAgent, field_error
 from server.events import emit
 from server.models import Record, utcnow
@@ -118,10 +119,13 @@ async def upload_record(
     state: State,
 ) -> dict[str, Any]:
     """Parse an uploaded record (errors name the line) and store it."""
+    filename = check_filename(file.filename or "record.txt", ("body", "file"))
+    check_json(name, ("body", "name"))
     content = await file.read()
     if not content:
         raise field_error(["body", "file"], "the file is empty")
-    filename = Path(file.filename or "record.txt").name
+    if (nul := content.find(b"\x00")) >= 0:
+        raise field_error(["body", "file"], f"{filename}: NUL byte at offset {nul}")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / filename
         path.write_bytes(content)

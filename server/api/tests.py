@@ -12,6 +12,7 @@ from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
 from rtho.channels import Channels
+from server.api.checks import check_json
 from server.api.deps import (
     MAX_ID,
     AgentPrincipal,
@@ -159,9 +160,12 @@ async def result(
     hands out the next test. A duplicate upload never claims.
     """
     try:
-        parsed = ResultMeta.model_validate(json.loads(meta))
+        raw_meta = json.loads(meta)
     except json.JSONDecodeError as exc:
         raise field_error(["body", "meta"], f"meta is not valid JSON: {exc}") from exc
+    check_json(raw_meta, ("body", "meta"))
+    try:
+        parsed = ResultMeta.model_validate(raw_meta)
     except ValidationError as exc:
         raise validation_error(exc, ("body", "meta")) from exc
     blob = await channels.read()

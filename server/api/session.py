@@ -1,0 +1,44 @@
+"""The dashboard's sign-in cookie, so the event stream and download links carry no token.
+
+`POST /api/session` (with the bearer token) sets an HttpOnly, SameSite=Strict cookie scoped to
+`/api` holding that token; GET requests of the same browser then authenticate with it
+(`server.api.deps.token_of`), writes never do. `DELETE /api/session` clears it.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from pydantic import BaseModel
+
+from server.api.deps import SESSION_COOKIE, ViewerOrAgent, token_of
+
+router = APIRouter(prefix="/api/session", tags=["auth"])
+
+
+class Identity(BaseModel):
+    """The signed-in token's holder and role."""
+
+    name: str
+    role: str
+
+
+@router.post("", response_model=Identity)
+def sign_in(request: Request, response: Response, principal: ViewerOrAgent) -> Identity:
+    """Set the session cookie to the bearer token of this request."""
+    response.set_cookie(
+        SESSION_COOKIE,
+        token_of(request.headers, request.method) or "",
+        path="/api",
+        httponly=True,
+        samesite="strict",
+        secure=request.url.scheme == "https",
+    )
+    return Identity(name=principal.name, role=principal.role)
+
+
+@router.delete("", status_code=204, response_class=Response)
+def sign_out(_: ViewerOrAgent) -> Response:
+    """Clear the session cookie."""
+    response = Response(status_code=204)
+    response.delete_cookie(SESSION_COOKIE, path="/api", httponly=True, samesite="strict")
+    return response

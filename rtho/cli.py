@@ -41,6 +41,12 @@ LAZY_COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class InputError(click.ClickException):
+    """Bad input to a subcommand: shown as one `Error: ...` line, exit status 2."""
+
+    exit_code = 2
+
+
 class LazyGroup(click.Group):
     """A click group whose subcommands are imported on first use (click's documented recipe)."""
 
@@ -56,6 +62,25 @@ class LazyGroup(click.Group):
             raise click.ClickException(f"{module_name}:{attr} is not a click command")
         return command
 
+    def invoke(self, ctx: click.Context) -> object:
+        """Run the subcommand. Bad input (a click usage error) is one line with exit status 2;
+        an error nobody turned into a message is one line with exit status 1, and its
+        traceback shows only under `rtho --debug`."""
+        try:
+            return super().invoke(ctx)
+        except click.UsageError as exc:  # bad input: one line, exit 2 (no usage block)
+            raise InputError(exc.format_message()) from exc
+        except (click.ClickException, click.exceptions.Exit, click.Abort, SystemExit):
+            raise
+        except Exception as exc:
+            if ctx.params.get("debug"):
+                raise
+            message = " ".join(str(exc).split()) or type(exc).__name__
+            click.echo(
+                f"Error: {type(exc).__name__}: {message} (rtho --debug shows where)", err=True
+            )
+            ctx.exit(1)
+
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         rows = [(name, LAZY_COMMANDS[name][1]) for name in self.list_commands(ctx)]
         with formatter.section("Commands"):
@@ -64,7 +89,8 @@ class LazyGroup(click.Group):
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="rtho")
-def main() -> None:
+@click.option("--debug", is_flag=True, help="Show the traceback of an unexpected error.")
+def main(debug: bool) -> None:
     """RTHO: real-time hybrid optimization of structures.
 
     An optimizer proposes designs; each design is judged by a real-time hybrid simulation test

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import click
+import yaml
 from pydantic import ValidationError
 
 from rtho.spec import CASES, StudySpec, load_spec
@@ -56,18 +57,26 @@ def _parse_sets(case: str, pairs: tuple[str, ...]) -> dict[str, float]:
 
 
 def _load_record(record: str) -> Any:
-    from rtho.catalog import load_record
+    from rtho.catalog import UnknownRecordError, load_record
     from rtho.ground_motions import RecordFormatError
 
     try:
         return load_record(record)
     except RecordFormatError as exc:
         raise click.BadParameter(str(exc), param_hint="--record") from exc
-    except (KeyError, FileNotFoundError) as exc:
+    except (UnknownRecordError, KeyError, OSError) as exc:
         raise click.BadParameter(
             f"{record!r} is neither a catalog id (see `rtho records`) nor a readable file",
             param_hint="--record",
         ) from exc
+
+
+def _one_line(exc: ValidationError) -> str:
+    """A pydantic error as one line: `field.path: message; ...`."""
+    return "; ".join(
+        f"{'.'.join(str(p) for p in e['loc']) or 'spec'}: {e['msg']}"
+        for e in exc.errors(include_url=False)
+    )
 
 
 def _result_json(result: Any, request: dict[str, Any]) -> dict[str, Any]:
@@ -281,7 +290,19 @@ def _spec_from_options(
         try:
             base = load_spec(spec_path)
         except ValidationError as exc:
-            raise click.ClickException(f"{spec_path}: invalid study spec:\n{exc}") from exc
+            raise click.BadParameter(f"{spec_path}: {_one_line(exc)}", param_hint="--spec") from exc
+        except yaml.MarkedYAMLError as exc:
+            mark = exc.problem_mark
+            where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+            raise click.BadParameter(
+                f"{spec_path}: not valid YAML: {where}{exc.problem}", param_hint="--spec"
+            ) from exc
+        except UnicodeDecodeError as exc:
+            raise click.BadParameter(
+                f"{spec_path}: not UTF-8 text (byte {exc.start})", param_hint="--spec"
+            ) from exc
+        except (ValueError, OSError, yaml.YAMLError) as exc:  # not a mapping, unreadable
+            raise click.BadParameter(" ".join(str(exc).split()), param_hint="--spec") from exc
         data = base.model_dump()
     elif case is None:
         raise click.UsageError("give --spec FILE or --case")
@@ -292,9 +313,11 @@ def _spec_from_options(
         refs = []
         for item in records:
             rid, _, scale = item.partition("@")
-            refs.append(
-                {"id": rid, "scale": float(scale) if scale else CASES[data["case"]].default_scale}
-            )
+            try:
+                factor = float(scale) if scale else CASES[data["case"]].default_scale
+            except (ValueError, KeyError) as exc:
+                raise click.BadParameter(f"{item!r}: {exc}", param_hint="--record") from exc
+            refs.append({"id": rid, "scale": factor})
         data["records"] = refs
     opt = dict(data.get("optimizer") or {})
     if optimizer is not None:
@@ -306,16 +329,30 @@ def _spec_from_options(
         key, sep, text = pair.partition("=")
         if not sep:
             raise click.BadParameter(f"expected key=value, got {pair!r}", param_hint="--setting")
-        opt.setdefault("settings", {})[key.strip()] = json.loads(text) if text else None
+        try:
+            value = json.loads(text) if text else None
+        except ValueError as exc:
+            raise click.BadParameter(
+                f"{key}: {text!r} is not JSON", param_hint="--setting"
+            ) from exc
+        opt.setdefault("settings", {})[key.strip()] = value
     data["optimizer"] = opt
     if mode is not None:
         data["mode"] = mode
     if mode == "numerical" or data.get("mode") == "numerical":
         data.pop("hardware", None)
     try:
-        return StudySpec.model_validate(data)
+        spec = StudySpec.model_validate(data)
     except ValidationError as exc:
-        raise click.ClickException(f"invalid study:\n{exc}") from exc
+        raise click.BadParameter(_one_line(exc), param_hint="the study") from exc
+    if spec.mode == "hardware":
+        raise click.BadParameter(
+            "mode: hardware runs on a lab rig through `rtho serve` and `rtho agent --rig "
+            "shake-table|actuator-mr --target HOST:PORT`; `rtho optimize` runs only numerical "
+            "or simulated RTHS (mode: rths) in-process",
+            param_hint="mode",
+        )
+    return spec
 
 
 @click.command()
@@ -386,7 +423,14 @@ def optimize(
     if seed_from is not None:
         from rtho.spec import seeded_spec
 
-        source = json.loads(seed_from.read_text())
+        try:
+            source = json.loads(seed_from.read_text())
+        except (ValueError, OSError) as exc:
+            raise click.BadParameter(
+                f"{seed_from}: not a JSON study result ({exc})", param_hint="--seed-from"
+            ) from exc
+        if not isinstance(source, dict):
+            source = {}
         if source.get("case") != spec.case or not source.get("best_params"):
             raise click.BadParameter(
                 f"{seed_from} is not a finished {spec.case} study", param_hint="--seed-from"

@@ -241,6 +241,8 @@ def looks_like_at2(text: str) -> bool:
 def read_record(path: str | Path) -> GroundMotion:
     """Read a record file, AT2 or two-column, chosen from its content."""
     text, name, source = _read_text(Path(path))
+    if not text.strip():
+        raise RecordFormatError(f"{source}: the file is empty")
     gm = read_at2(text) if looks_like_at2(text) else read_two_column(text)
     gm.name, gm.source = name, source
     return gm

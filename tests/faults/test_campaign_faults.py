@@ -212,7 +212,10 @@ def _auth(lab: Lab) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # the link, not the DB
-@pytest.mark.parametrize("lab", [15.0], indirect=True)  # the lease outlives the outages
+# The lease must outlive the cut, which lasts until far-a's paced test has ended and its result
+# sits in the outbox, plus the retries after it: on a loaded machine that took more than 15 s,
+# the lease ran out and far-b claimed the test first. 60 s outlives it with room to spare.
+@pytest.mark.parametrize("lab", [60.0], indirect=True)
 def test_link_cut_and_hung_results_delivered_after(lab: Lab) -> None:
     spec = study_spec(lab.record_id, seed=19)
     expected = reference_run(spec, lab.csv_path)

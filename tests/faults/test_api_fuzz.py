@@ -2,15 +2,17 @@
 
 - every operation of the server's own OpenAPI schema (schemathesis, positive and negative
   examples: valid inputs and inputs that break the schema) against a live uvicorn server with a
-  token of the right role (agent endpoints: an agent token; the rest: admin), sometimes no token
-  or an unknown one; the SSE stream is left out (it never ends);
+  token of the right role (agent endpoints: an agent token; the rest: admin) most often, the
+  admin, operator, viewer and agent tokens each in turn, sometimes no token or an unknown one;
+  the SSE stream is left out (it never ends);
 - StudySpec bodies mutated by Hypothesis (a field replaced by any JSON value, including NaN,
   huge integers, nested junk, or removed), sent to POST /api/studies.
 
 Every answer is below 500; every 4xx carries a non-empty `detail` (422: a list of
 `{loc, msg}` with `loc` starting at "body", "path", "query" or "header"); 401 without a valid
-token (or 400/422 for a body that is not even JSON / multipart: FastAPI decodes the body
-before the auth dependency runs; never a 2xx, 403, 404 or 409). The number of examples is bounded (FUZZ_EXAMPLES per operation and generation mode), and
+token (or 400/422 for a read whose query is malformed: FastAPI checks it before the auth
+dependency runs; a write is authenticated before its body is read; never a 2xx, 403, 404 or
+409). The number of examples is bounded (FUZZ_EXAMPLES per operation and generation mode), and
 Hypothesis is derandomized so that a failure replays.
 """
 
@@ -42,6 +44,7 @@ SPEC_EXAMPLES = 60
 SKIP = {("GET", "/api/events")}  # server-sent events: an endless stream
 AGENT_OPS = ("/api/agents/register", "/claim", "/heartbeat", "/interrupted", "/result")
 LOCATIONS = {"body", "path", "query", "header", "cookie"}
+ROLES = ("admin", "operator", "viewer", "agent")
 
 HYPOTHESIS = {
     "deadline": None,
@@ -153,7 +156,9 @@ def test_every_operation_answers_4xx_with_a_detail_never_5xx(
             role = "agent"
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
             strategy = operation.as_strategy(generation_mode=mode)
-            auth = st.sampled_from(["role", "role", "role", "role", "none", "unknown"])
+            # the right role's token most often, every other role's too (403 expected), no
+            # token or an unknown one
+            auth = st.sampled_from(["role", "role", "role", *ROLES, "none", "unknown"])
 
             @hsettings(max_examples=FUZZ_EXAMPLES, **HYPOTHESIS)
             @given(case=strategy, who=auth)
@@ -161,6 +166,8 @@ def test_every_operation_answers_4xx_with_a_detail_never_5xx(
                 headers = dict(case.headers or {})
                 if who == "role":
                     headers["Authorization"] = f"Bearer {tokens[role]}"  # noqa: B023
+                elif who in ROLES:
+                    headers["Authorization"] = f"Bearer {tokens[who]}"
                 elif who == "unknown":
                     headers["Authorization"] = "Bearer rtho_unknown_token"
                 else:
@@ -171,7 +178,8 @@ def test_every_operation_answers_4xx_with_a_detail_never_5xx(
                 public = operation.path == "/api/health"  # noqa: B023
                 if public:
                     assert response.status_code == 200, response.text
-                problem = _problem(response.status_code, response.content, who == "role" or public)
+                had_token = who == "role" or who in ROLES or public
+                problem = _problem(response.status_code, response.content, had_token)
                 assert problem is None, f"{case.as_curl_command()}\n-> {problem}"
 
             try:

@@ -464,8 +464,8 @@ def render_report(
 def _read_json(path: Path, what: str) -> Any:
     try:
         return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise click.ClickException(f"{path}: not valid JSON ({what}): {exc}") from exc
+    except (ValueError, OSError) as exc:  # JSON, encoding, unreadable
+        raise click.BadParameter(f"{path}: not valid JSON ({what}): {exc}") from exc
 
 
 @click.command()
@@ -526,6 +526,6 @@ def report(
             matrix = data["screening"] if isinstance(data, dict) and "screening" in data else data
         page = render_report(primary, reference, matrix, plotlyjs=plotlyjs)
     except ValueError as exc:
-        raise click.ClickException(str(exc)) from exc
+        raise click.BadParameter(str(exc)) from exc
     out.write_text(page, encoding="utf-8")
     click.echo(f"wrote {out} ({len(page) / 1e6:.2f} MB)")

@@ -4,9 +4,10 @@ It opens the database (refusing a stale schema with a message naming `rtho db up
 the routers, the body-size limit (413, from Content-Length and while reading), authentication of
 writes before their body is read (401), the edge checks of every request (`server.api.checks`:
 422 on NUL / NaN / inf), CORS (closed unless RTHO_CORS_ORIGINS lists origins), access-log
-redaction of query secrets (`server.access_log`), the static dashboard (`frontend/` at `/`, assets at `/static/`)
-and Plotly.js from the installed plotly package at `/static/plotly.min.js`. The lifespan recovers
-expired leases and reconciles every active study at start, then keeps recovering leases every
+redaction of query secrets (`server.access_log`), the static dashboard (`frontend/` at `/`,
+assets at `/static/`) and Plotly.js from the installed plotly package at
+`/static/plotly.min.js`. The lifespan gives live leases their start-up grace, recovers what is
+due and reconciles every active study at start, then keeps recovering leases every
 `recover_seconds` in a background task.
 """
 

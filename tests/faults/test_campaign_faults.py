@@ -40,6 +40,8 @@ from harness import (
     Lab,
     TcpProxy,
     assert_counted_once,
+    close_lab,
+    make_lab,
     reference_run,
     study_spec,
 )
@@ -250,3 +252,67 @@ def test_link_cut_and_hung_results_delivered_after(lab: Lab) -> None:
         assert "refused the result" not in agents[0].text() + agents[1].text()
     finally:
         proxy.close()
+
+
+# -- 5. everything at once on PostgreSQL ----------------------------------------------------------
+
+OUTAGE_S = 30.0  # issue 17: the server down for 30 s
+
+
+@pytest.mark.postgres
+@pytest.mark.timeout(900)
+def test_postgresql_campaign_with_agent_and_server_kills_and_an_outage(
+    tmp_path: Path, pg_url: str
+) -> None:
+    """10 kill -9s of agents, 2 of the server (the second followed by a 30-s outage) in one
+    campaign: every result that reached an outbox is accepted (none refused, so none re-run
+    because of the server), nothing is lost or counted twice, and the optimum is the
+    uninterrupted run's.
+
+    The 12-s lease is shorter than the outage: the start-up grace (one lease period for every
+    live lease) is what lets the holders deliver from their outboxes (their retry backoff is at
+    most 10 s) before anyone else may claim those tests.
+    """
+    lab = make_lab(tmp_path, pg_url, 12.0)
+    try:
+        spec = study_spec(lab.record_id, iterations=12, seed=23)
+        expected = reference_run(spec, lab.csv_path)
+        study_id = int(lab.op.create_study(spec)["id"])
+        names = ["pg-a", "pg-b", "pg-c"]
+        running = {name: lab.agent(name, "--paced") for name in names}
+        rng = random.Random(20261218)
+        kills = 0
+
+        def kill_agents(n: int) -> None:
+            nonlocal kills
+            for _ in range(n):
+                time.sleep(rng.uniform(0.5, 2.5))
+                name = rng.choice(names)
+                running[name].kill9()
+                kills += 1
+                time.sleep(rng.uniform(0.0, 0.5))
+                running[name] = lab.agent(name, "--paced")
+
+        kill_agents(5)
+        lab.server.kill9()
+        time.sleep(rng.uniform(0.5, 1.5))
+        lab.server.start()
+        kill_agents(5)
+        wait_for(lambda: _claimed_by(lab.op, study_id, "pg-a"), 60, "pg-a to claim a test")
+        time.sleep(0.5)  # mid-test: its result will wait in the outbox through the outage
+        assert not _done(lab.op, study_id)  # the outage lands mid-campaign
+        lab.server.kill9()
+        time.sleep(OUTAGE_S)
+        lab.server.start()
+        _finish(lab, study_id)
+        assert kills == 10 and lab.server.starts == 3
+        assert_counted_once(lab.op, study_id, expected, lab.server.database_url)
+        for name in names:
+            agent = running[name]
+            wait_for(lambda a=agent: not _pending(a), 30, f"{name}'s outbox to empty")
+            assert _rejected(agent) == [], f"{name}: a result was refused"
+        logs = "".join(a.text() for a in lab.agents)
+        assert "refused the result" not in logs
+        assert "kept in the outbox" in logs  # the outage really held results back
+    finally:
+        close_lab(lab)

@@ -118,6 +118,27 @@ def _pg_restart() -> None:
 # -- 1. agents killed with SIGKILL ------------------------------------------------------------
 
 
+def _kill_agents_at_random(
+    lab: Lab,
+    study_id: int,
+    running: dict[str, AgentProc],
+    rng: random.Random,
+    n: int,
+    min_gap_s: float,
+) -> int:
+    """kill -9 up to `n` agents picked by `rng` at random moments (stopping once the study is
+    done), each restarted at once with the same name, token and outbox; returns the kills."""
+    kills = 0
+    while kills < n and not _done(lab.op, study_id):
+        time.sleep(rng.uniform(min_gap_s, 2.5))
+        name = rng.choice(list(running))
+        running[name].kill9()
+        kills += 1
+        time.sleep(rng.uniform(0.0, 0.5))
+        running[name] = lab.agent(name, "--paced")
+    return kills
+
+
 def test_agents_killed_9_at_random_moments(lab: Lab) -> None:
     spec = study_spec(lab.record_id, seed=11)
     expected = reference_run(spec, lab.csv_path)
@@ -132,15 +153,8 @@ def test_agents_killed_9_at_random_moments(lab: Lab) -> None:
     time.sleep(0.5)
     running["rig-a"].kill9()
     running["rig-a"] = lab.agent("rig-a", "--paced")
-    kills = 1
     # then at random moments, whatever the agent is doing (claiming, running, uploading)
-    while kills < 4 and not _done(lab.op, study_id):
-        time.sleep(rng.uniform(0.3, 2.5))
-        name = rng.choice(names)
-        running[name].kill9()
-        kills += 1
-        time.sleep(rng.uniform(0.0, 0.5))
-        running[name] = lab.agent(name, "--paced")
+    kills = 1 + _kill_agents_at_random(lab, study_id, running, rng, 3, 0.3)
     _finish(lab, study_id)
     tests = assert_counted_once(lab.op, study_id, expected, lab.server.database_url)
     killed = next(t for t in tests if t["id"] == victim["id"])
@@ -281,23 +295,11 @@ def test_postgresql_campaign_with_agent_and_server_kills_and_an_outage(
         names = ["pg-a", "pg-b", "pg-c"]
         running = {name: lab.agent(name, "--paced") for name in names}
         rng = random.Random(20261218)
-        kills = 0
-
-        def kill_agents(n: int) -> None:
-            nonlocal kills
-            for _ in range(n):
-                time.sleep(rng.uniform(0.5, 2.5))
-                name = rng.choice(names)
-                running[name].kill9()
-                kills += 1
-                time.sleep(rng.uniform(0.0, 0.5))
-                running[name] = lab.agent(name, "--paced")
-
-        kill_agents(5)
+        kills = _kill_agents_at_random(lab, study_id, running, rng, 5, 0.5)
         lab.server.kill9()
         time.sleep(rng.uniform(0.5, 1.5))
         lab.server.start()
-        kill_agents(5)
+        kills += _kill_agents_at_random(lab, study_id, running, rng, 5, 0.5)
         wait_for(lambda: _claimed_by(lab.op, study_id, "pg-a"), 60, "pg-a to claim a test")
         time.sleep(0.5)  # mid-test: its result will wait in the outbox through the outage
         assert not _done(lab.op, study_id)  # the outage lands mid-campaign
@@ -306,7 +308,7 @@ def test_postgresql_campaign_with_agent_and_server_kills_and_an_outage(
         lab.server.start()
         _finish(lab, study_id)
         assert kills == 10 and lab.server.starts == 3
-        assert_counted_once(lab.op, study_id, expected, lab.server.database_url)
+        tests = assert_counted_once(lab.op, study_id, expected, lab.server.database_url)
         for name in names:
             agent = running[name]
             wait_for(lambda a=agent: not _pending(a), 30, f"{name}'s outbox to empty")
@@ -314,5 +316,11 @@ def test_postgresql_campaign_with_agent_and_server_kills_and_an_outage(
         logs = "".join(a.text() for a in lab.agents)
         assert "refused the result" not in logs
         assert "kept in the outbox" in logs  # the outage really held results back
+        reruns = sum(t["attempts"] - 1 for t in tests)
+        print(
+            f"\nPostgreSQL campaign: {len(tests)} tests, {kills} agent kills, 2 server kills, "
+            f"a {OUTAGE_S:.0f}-s outage; {reruns} re-claims (tests of killed agents), 0 results "
+            f"refused, {logs.count('delivered')} outbox deliveries logged"
+        )
     finally:
         close_lab(lab)

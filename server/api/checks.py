@@ -74,7 +74,8 @@ async def edge_checks(request: Request) -> None:
     for name, value in request.query_params.multi_items():
         if "\x00" in name or "\x00" in value:
             raise _error(("query", name), "must not contain a NUL character")
-    if request.headers.get("content-type", "").startswith("application/json"):
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind == "application/json" or (kind.startswith("application/") and kind.endswith("+json")):
         raw = await request.body()  # already read and cached by FastAPI for the route's body
         try:
             data = json.loads(raw) if raw else None

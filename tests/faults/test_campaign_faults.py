@@ -320,7 +320,7 @@ def test_postgresql_campaign_with_agent_and_server_kills_and_an_outage(
         print(
             f"\nPostgreSQL campaign: {len(tests)} tests, {kills} agent kills, 2 server kills, "
             f"a {OUTAGE_S:.0f}-s outage; {reruns} re-claims (tests of killed agents), 0 results "
-            f"refused, {logs.count('delivered')} outbox deliveries logged"
+            "refused"
         )
     finally:
         close_lab(lab)

@@ -27,7 +27,8 @@ def test_two_worker_processes_serve_one_database(settings: Settings, tmp_path: P
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
     try:
         url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
+        # two spawned workers import everything anew: over a minute on two loaded cores
+        deadline = time.monotonic() + 240
         while True:
             try:
                 if httpx.get(url + "/api/health", timeout=2).status_code == 200:

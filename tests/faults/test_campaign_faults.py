@@ -13,11 +13,14 @@ and with the same optimum and history as the uninterrupted in-process run with t
   connections) and the agents retry;
 - the agent–server link cut (connections reset, new ones refused) and then hung (bytes held)
   by a TCP proxy between the agents and the server: results wait in the outbox and are delivered
-  after, nothing lost and nothing doubled (SQLite: the fault is in the network, not the DB).
+  after, nothing lost and nothing doubled (SQLite: the fault is in the network, not the DB);
+- all at once on PostgreSQL: 10 kill -9s of agents, 2 of the server, the second followed by a
+  30-s outage, with no result refused (so none re-run because of the server).
 
-Leases: 3 s when agents are killed (a killed agent's test comes back quickly); 20 s / 15 s when
-the server or the link is down, so that a lease outlives the outage (a test re-claimed by another
-agent token while its first holder was cut off hits the 403 bug pinned in test_uploads.py).
+Leases: 3 s when agents are killed (a killed agent's test comes back quickly); 20 s / 60 s when
+the server or the link is down, so that a lease outlives the outage; 12 s in the PostgreSQL
+campaign, shorter than its 30-s outage, where the server's start-up grace (one lease period
+for every live lease) is what keeps the holders' results.
 
 Studies are numerical (case two-story, PSO swarm 3, 4 iterations, one 2-s record at 512 Hz).
 Agents run paced (a test lasts the record's 2 s of wall clock) so that faults land mid-test; the

@@ -114,3 +114,26 @@ def test_a_damaged_archive_is_a_format_error() -> None:
     blob[len(blob) // 2] ^= 0xFF  # one flipped byte: the zip's CRC or the deflate stream fails
     with pytest.raises(ChannelsFormatError):
         Channels.from_npz_bytes(bytes(blob))
+
+
+def test_decoding_is_bounded_before_anything_is_inflated() -> None:
+    from support.uploads import many_entries, zip_bomb
+
+    bomb = zip_bomb(64 << 20)
+    with pytest.raises(ChannelsFormatError, match=r"inflate to 6710\d+ bytes, more than the 1000"):
+        Channels.from_npz_bytes(bomb, max_bytes=1000)
+    with pytest.raises(ChannelsFormatError, match="300 entries, at most 129"):
+        Channels.from_npz_bytes(many_entries(300))
+    ch = Channels(dt=0.01)
+    ch.add("acc_base", np.linspace(0.0, 1.0, 64), "m/s^2")
+    blob = ch.to_npz_bytes(compact=True)
+    assert Channels.from_npz_bytes(blob, max_bytes=64 * 8 + 1024).n_samples == 64
+
+
+@pytest.mark.parametrize("dtype", ["<U3", "|S2", "|b1", "<c16", "<M8[s]"])
+def test_channels_must_be_numbers(dtype: str) -> None:
+    meta = json.dumps({"dt": 0.01, "units": {"x": "-"}, "order": ["x"]}).encode()
+    buf = io.BytesIO()
+    np.savez(buf, **{META_KEY: np.frombuffer(meta, np.uint8), "ch_0": np.zeros(3, dtype=dtype)})
+    with pytest.raises(ChannelsFormatError, match="not a number"):
+        Channels.from_npz_bytes(buf.getvalue())

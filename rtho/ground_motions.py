@@ -246,6 +246,14 @@ def read_record(path: str | Path) -> GroundMotion:
     return gm
 
 
+def resampled_length(npts: int, dt: float, rate_hz: float) -> int:
+    """Samples of a record of `npts` samples at step `dt` resampled to rate_hz (`resample`),
+    which is also the number of steps of a test under it."""
+    if npts < 2:
+        return int(npts)
+    return int(np.floor((npts - 1) * dt * rate_hz + 1e-9)) + 1
+
+
 def resample(acc: np.ndarray, dt: float, rate_hz: float) -> np.ndarray:
     """Resample a band-limited record from step dt to rate_hz; samples at k / rate_hz, k >= 0.
 
@@ -256,7 +264,7 @@ def resample(acc: np.ndarray, dt: float, rate_hz: float) -> np.ndarray:
         raise ValueError(f"dt and rate_hz must be > 0, got dt={dt}, rate_hz={rate_hz}")
     if acc.size < 2:
         return acc.copy()
-    n_out = int(np.floor((acc.size - 1) * dt * rate_hz + 1e-9)) + 1
+    n_out = resampled_length(acc.size, dt, rate_hz)
     ratio = Fraction(rate_hz * dt).limit_denominator(1000)
     if abs(float(ratio) - rate_hz * dt) <= 1e-9 * rate_hz * dt:
         if ratio == 1:

@@ -17,6 +17,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
+from rtho.validity import Acceptance
+
 CaseId = Literal["two-story", "five-story-mr"]
 Mode = Literal["numerical", "rths", "hardware"]
 OptimizerName = Literal["pso", "spso2011", "grid", "bo", "cmaes"]
@@ -174,6 +176,7 @@ class StudySpec(BaseModel):
     mode: Mode = "numerical"
     rate_hz: int = Field(default=1024, ge=256, le=4096)
     options: RTHSOptions = Field(default_factory=RTHSOptions)
+    acceptance: Acceptance = Field(default_factory=Acceptance)
     max_tests: int | None = Field(default=None, ge=1, le=1_000_000)
     seed_from_study: int | None = Field(
         default=None,

@@ -94,6 +94,48 @@ def tracking_criteria(
     return {k: float(v) for k, v in out.items()}
 
 
+ENERGY_BAND_HZ = 20.0  # seed study: measured responses are judged below 20 Hz
+
+
+def _boxcar(x: np.ndarray, width: int) -> np.ndarray:
+    """Moving average over `width` samples ("valid" part: n - width + 1 values)."""
+    c = np.concatenate(([0.0], np.cumsum(x)))
+    return (c[width:] - c[:-width]) / width
+
+
+def interface_energy_error_pct(
+    target: np.ndarray, measured: np.ndarray, force: np.ndarray, dt: float
+) -> float:
+    """Energy error of the interface (%): the work the interface force does on the tracking
+    error, |Σ f·Δ(x_m − x_t)|, over the work it does on the target, Σ |f·Δx_t|.
+
+    The tracking-error energy of Mosqueda, Stojadinovic & Mahin, "Real-time error monitoring
+    for hybrid simulation" (J. Struct. Eng. 133(8), 2007; recalled, not in the reference
+    files): a lagging transfer system feeds energy into the numerical side through the
+    interface force (the negative damping of rths_anchors §4), which J2 alone does not weigh.
+    The signals are first averaged over 1/20 s (a boxcar whose first null is at the seed's
+    20-Hz band; ours), so the case-2 actuator's 28-Hz stick-slip against the damper, which
+    moves the peaks by < 1 %, does not count as energy error (13 % unsmoothed on the nominal
+    rig, 0.3-0.9 % smoothed; 3.6-4.8 % with 20 ms of extra link delay). NaN when the target
+    does no work.
+    """
+    xt = np.asarray(target, dtype=np.float64)
+    xm = np.asarray(measured, dtype=np.float64)
+    f = np.asarray(force, dtype=np.float64)
+    n = min(xt.size, xm.size, f.size)
+    width = max(1, round(1.0 / (ENERGY_BAND_HZ * dt)))
+    if n < width + 2:
+        return math.nan
+    st = _boxcar(xt[:n], width)
+    se = _boxcar(xm[:n] - xt[:n], width)
+    sf = _boxcar(f[:n], width)
+    fm = 0.5 * (sf[1:] + sf[:-1])  # the force over each step (trapezoidal work)
+    work = float(np.sum(np.abs(fm * np.diff(st))))
+    if not work > 0.0:
+        return math.nan
+    return 100.0 * abs(float(np.dot(fm, np.diff(se)))) / work
+
+
 def _errors(measured: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
     """Normalised RMS and peak error (%) of measured against reference, over their overlap."""
     xm = np.asarray(measured, dtype=np.float64)

@@ -197,14 +197,19 @@ MEASURED: dict[str, tuple[str, ...]] = {
 
 
 def required_channels(case: str, rig_kind: str) -> tuple[str, ...]:
-    """The channels a test of `case` on `rig_kind` logs (rtho.rths.loop)."""
+    """The channels a test of `case` on `rig_kind` must hold: what the loop logs
+    (rtho.rths.loop); for a numerical rig the response (t, ground_acc, acc_*, disp_*), which
+    `rtho.numerical` gives too."""
     from rtho.rths.loop import C1_CHANNELS, C1_NUM_CHANNELS, C2_CHANNELS  # loop imports spec
 
     if case == "two-story":
         spec = C1_NUM_CHANNELS if rig_kind == "numerical" else C1_CHANNELS
     else:
         spec = C2_CHANNELS
-    return tuple(name for name, _ in spec)
+    names = tuple(name for name, _ in spec)
+    if rig_kind == "numerical":  # a model run: the response it is scored on
+        return tuple(n for n in names if n in ("t", "ground_acc") or n[:4] in ("acc_", "disp"))
+    return names
 
 
 def longest_flat_run(values: np.ndarray) -> int:

@@ -140,7 +140,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(QueueError)
     async def _queue_error(_: Request, exc: QueueError) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=exc.status)
+        return JSONResponse({"detail": getattr(exc, "detail", None) or str(exc)}, exc.status)
 
     @app.exception_handler(BlobError)
     async def _blob_error(_: Request, exc: BlobError) -> JSONResponse:

@@ -193,6 +193,10 @@ class RthoClient:
         """POST /api/studies/{id}/resume."""
         return self._json("POST", f"/api/studies/{study_id}/resume")
 
+    def skip(self, study_id: int) -> dict[str, Any]:
+        """POST /api/studies/{id}/skip: give up the candidate a needs_attention study waits on."""
+        return self._json("POST", f"/api/studies/{study_id}/skip")
+
     def stop(self, study_id: int) -> dict[str, Any]:
         """POST /api/studies/{id}/stop."""
         return self._json("POST", f"/api/studies/{study_id}/stop")

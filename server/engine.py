@@ -3,9 +3,10 @@
 State machine (literal table `TRANSITIONS`, in the manner of bluesky's RunEngine):
 
     created  -> running | failed
-    running  -> pausing | stopping | completed | failed
+    running  -> pausing | stopping | completed | needs_attention | failed
     pausing  -> paused | running (resume cancels the pause) | stopping | failed
     paused   -> running | stopping | failed
+    needs_attention -> running (resume, or skip the candidate) | stopping | failed
     stopping -> stopped | failed
     completed, stopped, failed: terminal
 
@@ -21,6 +22,17 @@ An illegal transition raises `IllegalTransition` (HTTP 409).
 - Failed: an error while advancing a generation (e.g. in the optimizer) rolls back
   only the advance (a savepoint), keeps the accepted result and moves the study to `failed`
   with the error as its `stop_reason`.
+- Validity: every upload is judged by the server from its stored channels and its job
+  (`rtho.validity.assess_test`, the study's `acceptance`). An invalid one (completed or
+  aborted) is kept as an `invalid_results` row with its reason, never scored, answered 422
+  naming the failed checks, and its test re-queued (or `failed` on its last attempt, the
+  attempts limit holds), with a `test.invalid` event. A refused test (the stability gate) is
+  accepted as before, not valid, and scored infeasible.
+- Needs attention: when a candidate fails acceptance a second time (and its test was
+  re-queued), a running study becomes `needs_attention`: no new tests are handed out (as a
+  deferred pause), in-flight tests finish, until an operator resumes (the test re-runs),
+  skips the candidate (its queued tests `failed`: scored infeasible with the reason) or
+  stops.
 - Resume: `running` again; the optimizer state, candidates and tests are all in the database,
   so the study continues exactly where it stood (also after a server restart).
 
@@ -67,25 +79,37 @@ from rtho.channels import Channels, ChannelsFormatError
 from rtho.objectives import test_metrics
 from rtho.optimizers import make_optimizer, optimizer_from_state
 from rtho.optimizers.base import Optimizer, finite_or_none
+from rtho.rths.rig import ActuatorLimits
 from rtho.spec import StudySpec
+from rtho.validity import Acceptance, Expectation, Verdict, assess_test
 from server import queue
 from server.blobs import BlobStore
 from server.config import Settings
 from server.db import Database
 from server.events import EventBus, emit
-from server.models import Agent, Candidate, Record, Result, Study, TestJob, utcnow
+from server.models import (
+    Agent,
+    Candidate,
+    InvalidResult,
+    Record,
+    Result,
+    Study,
+    TestJob,
+    utcnow,
+)
 
 TRANSITIONS: dict[str, tuple[str, ...]] = {
     "created": ("running", "failed"),
-    "running": ("pausing", "stopping", "completed", "failed"),
+    "running": ("pausing", "stopping", "completed", "needs_attention", "failed"),
     "pausing": ("paused", "running", "stopping", "failed"),
     "paused": ("running", "stopping", "failed"),
+    "needs_attention": ("running", "stopping", "failed"),
     "stopping": ("stopped", "failed"),
     "completed": (),
     "stopped": (),
     "failed": (),
 }
-ACTIVE = ("running", "pausing", "paused", "stopping")
+ACTIVE = ("running", "pausing", "paused", "needs_attention", "stopping")
 
 log = logging.getLogger("rtho.engine")
 
@@ -111,7 +135,19 @@ _AGENT_BEAT_OWN = (
 )
 _AGENT_OWNER = select(_AGENTS.c.user_id).where(_AGENTS.c.id == bindparam("aid"))
 _TEST_STUDY = select(_TESTS.c.study_id).where(_TESTS.c.id == bindparam("tid"))
-_TEST_LEASE = select(_TESTS.c.status, _TESTS.c.lease_token).where(_TESTS.c.id == bindparam("tid"))
+# what an upload is judged against and whether its lease looks current (one read, no lock)
+_TEST_JUDGE = (
+    select(
+        _TESTS.c.study_id,
+        _TESTS.c.record_id,
+        _TESTS.c.rig_kind,
+        _TESTS.c.status,
+        _TESTS.c.lease_token,
+        _AGENTS.c.capabilities,
+    )
+    .select_from(_TESTS.outerjoin(_AGENTS, _AGENTS.c.id == _TESTS.c.agent_id))
+    .where(_TESTS.c.id == bindparam("tid"))
+)
 _UNFINISHED = (
     select(_TESTS.c.id)
     .where(
@@ -264,6 +300,20 @@ class Upload:
     blob: bytes
     metrics: dict[str, Any]
     sha256: str | None = None  # of `blob`, computed by verify_upload
+    channels: Channels | None = None  # decoded by verify_upload, judged by upload_result
+
+
+def registered_limits(capabilities: dict[str, Any] | None) -> ActuatorLimits | None:
+    """The limits an agent registered for its rig (None: the rig kind's defaults)."""
+    lim = (capabilities or {}).get("limits")
+    if not isinstance(lim, dict):
+        return None
+    try:
+        return ActuatorLimits(
+            float(lim["stroke_m"]), float(lim["velocity_m_s"]), float(lim["force_n"])
+        )
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def _generation_done(session: Session, study_id: int, generation: int) -> bool:
@@ -724,6 +774,7 @@ class Engine:
                 "mode": row.mode,
                 "rate_hz": int(row.spec.get("rate_hz", 1024)),
                 "options": dict(row.spec.get("options") or {}),
+                "acceptance": Acceptance.model_validate(row.spec.get("acceptance") or {}),
             }
             self._study_job_fields[study_id] = known
         return known
@@ -907,20 +958,52 @@ class Engine:
         if status not in ("completed", "aborted", "refused", "interrupted"):
             raise queue.BadResult("meta.status must be completed, aborted, refused or interrupted")
         metrics: dict[str, Any] = {}
-        if status == "completed":
+        channels: Channels | None = None
+        if status in ("completed", "aborted"):
             try:
                 channels = Channels.from_npz_bytes(blob)
-                if channels.n_samples == 0:
-                    raise ValueError("the file holds no samples")
-                for name, values in channels.data.items():
-                    if not np.all(np.isfinite(values)):
-                        raise ValueError(f"channel {name!r} has non-finite samples")
-                metrics = json_safe(test_metrics(channels, compiled=False))
             except (ChannelsFormatError, ValueError, KeyError) as exc:
                 raise queue.BadResult(f"channels: {exc}") from exc
-        return Upload(meta=meta, blob=blob, metrics=metrics, sha256=digest)
+            # the verdict (upload_result) judges samples, finiteness and the rest; metrics
+            # of what it will refuse are kept with the invalid result
+            if channels.n_samples > 1:
+                try:
+                    metrics = json_safe(test_metrics(channels, compiled=False))
+                except (ValueError, KeyError):
+                    metrics = {}
+        return Upload(meta=meta, blob=blob, metrics=metrics, sha256=digest, channels=channels)
 
-    def _store_blob_early(self, test_id: int, token: str, blob: bytes, digest: str) -> None:
+    def judge(self, test_id: int, upload: Upload) -> tuple[Any, Verdict]:
+        """The test's row (`_TEST_JUDGE`) and the verdict on its upload (rtho.validity).
+
+        What the test should hold comes from its job, never from the agent: the study's case,
+        mode, rate and acceptance, the record's length, the rig kind and the limits its agent
+        registered (the kind's defaults otherwise); only the outcome (status, reason, safety
+        events) is the agent's report, and it can only make a test invalid.
+        """
+        with self.db.begin_read() as conn:
+            row = conn.execute(_TEST_JUDGE, {"tid": test_id}).first()
+            if row is None:
+                raise queue.NotFound(f"test {test_id} not found")
+            fields = self._job_fields(conn, row.study_id)
+        record = self.record_samples(row.record_id)
+        meta = upload.meta
+        expected = Expectation.for_record(
+            record_n_samples=len(record.data) // 8,
+            record_dt=record.dt,
+            rate_hz=fields["rate_hz"],
+            case=fields["case"],
+            rig_kind=row.rig_kind,
+            mode=fields["mode"],
+            status=str(meta.get("status") or "completed"),
+            reason=str(meta.get("reason") or ""),
+            safety_events=list(meta.get("safety_events") or []),
+            limits=registered_limits(row.capabilities),
+        )
+        verdict = assess_test(upload.channels, expected=expected, acceptance=fields["acceptance"])
+        return row, verdict
+
+    def _store_blob_early(self, row: Any, token: str, blob: bytes, digest: str) -> None:
         """Write the channels before the transaction when the lease looks current.
 
         So no row lock (and on SQLite not the database write lock) is held across the blob's
@@ -928,11 +1011,8 @@ class Engine:
         blob whose upload is then refused stays unreferenced on disk (content-addressed, so it
         is harmless and never served).
         """
-        with self.db.begin_read() as conn:
-            row = conn.execute(_TEST_LEASE, {"tid": test_id}).first()
         current = (
-            row is not None
-            and row.status in (queue.CLAIMED, queue.QUEUED)
+            row.status in (queue.CLAIMED, queue.QUEUED)
             and row.lease_token is not None
             and secrets.compare_digest(row.lease_token, token)
         )
@@ -979,8 +1059,12 @@ class Engine:
             if claim_next is not None:
                 out.update(self._claim_after(claim_next, user_id))
             return out
+        row, verdict = self.judge(test_id, upload)
         if upload.sha256 is not None:
-            self._store_blob_early(test_id, token, upload.blob, upload.sha256)
+            self._store_blob_early(row, token, upload.blob, upload.sha256)
+        failed = [c.model_dump() for c in verdict.failed]
+        if not verdict.valid and upload.meta.get("status") != "refused":
+            self._reject(test_id, upload, failed, user_id)  # raises InvalidTest (422)
         job: dict[str, Any] | None = None
         claim_error: str | None = None
         with self.db.begin() as conn:
@@ -995,6 +1079,7 @@ class Engine:
                 lambda data, sha: self.blobs.put(data, sha, verified=verified),
                 upload.metrics,
                 digest=upload.sha256,
+                failed=failed,
             )
             if not duplicate:
                 emit(
@@ -1006,6 +1091,8 @@ class Engine:
                         "generation": test.generation,
                         "candidate_index": test.candidate_index,
                         "status": upload.meta.get("status"),
+                        "valid": verdict.valid,
+                        "failed": failed,
                         "metrics": {
                             k: upload.metrics.get(k) for k in ("peak_abs_acc", "peak_drift")
                         },
@@ -1037,6 +1124,142 @@ class Engine:
             if claim_error is not None:
                 out["claim_error"] = claim_error
         return out
+
+    def _reject(
+        self, test_id: int, upload: Upload, failed: list[dict[str, Any]], user_id: int | None
+    ) -> None:
+        """Keep an invalid upload (never scored), re-queue its test, raise InvalidTest (422).
+
+        On the test's last attempt the test is `failed` (its candidate scored infeasible, with
+        the verdict as reason). A candidate's second invalid upload whose test was re-queued
+        puts a running study in `needs_attention`. An identical repeat of an invalid upload
+        changes nothing and is answered with the same 422.
+        """
+        token = str(upload.meta.get("lease_token") or "")
+        sha = upload.sha256 or hashlib.sha256(upload.blob).hexdigest()
+        reason = "; ".join(str(c["message"]) for c in failed)
+        with self.db.session() as session:
+            study = self._lock_study(session, self._study_of(session, test_id))
+            test = queue.get_test(session, test_id, for_update=True)
+            self._owned(session, test, user_id, token)
+            repeat = session.execute(
+                select(InvalidResult.id).where(
+                    InvalidResult.test_id == test_id,
+                    InvalidResult.lease_token == token,
+                    InvalidResult.blob_sha256 == sha,
+                )
+            ).first()
+            if repeat is not None:
+                raise queue.InvalidTest(test_id, test.status, failed)
+            queue.check_lease(test, token, allow_requeued=True)
+            self.blobs.put(upload.blob, sha, verified=upload.sha256 is not None)
+            session.add(
+                InvalidResult(
+                    test_id=test.id,
+                    candidate_id=test.candidate_id,
+                    lease_token=token,
+                    attempt=test.attempts,
+                    status=str(upload.meta.get("status") or "completed"),
+                    reason=reason,
+                    failed=encode_json(failed),
+                    metrics=encode_json(upload.metrics),
+                    tracking=encode_json(dict(upload.meta.get("tracking") or {})),
+                    safety_events=encode_json(list(upload.meta.get("safety_events") or [])),
+                    blob_sha256=sha,
+                    bytes=len(upload.blob),
+                    created_at=utcnow(),
+                )
+            )
+            last = test.attempts >= self.settings.max_attempts
+            test.lease_token = None
+            test.lease_expires_at = None
+            if last:
+                test.status = queue.FAILED
+                test.finished_at = utcnow()
+                test.fail_reason = f"invalid on its last attempt ({test.attempts}): {reason}"
+            else:
+                test.status = queue.QUEUED
+                test.agent_id = None
+            session.flush()
+            emit(
+                session,
+                "test.invalid",
+                study.id,
+                {
+                    "test_id": test.id,
+                    "generation": test.generation,
+                    "candidate_index": test.candidate_index,
+                    "attempt": test.attempts,
+                    "status": test.status,
+                    "reason": reason,
+                    "failed": failed,
+                },
+            )
+            times = session.execute(
+                select(func.count())
+                .select_from(InvalidResult)
+                .where(InvalidResult.candidate_id == test.candidate_id)
+            ).scalar_one()
+            if not last and times >= 2 and study.status == "running":
+                self._transition(
+                    session,
+                    study,
+                    "needs_attention",
+                    f"candidate {test.candidate_index} of generation {test.generation} failed "
+                    f"acceptance {times} times (test {test.id}): {reason}",
+                )
+            self._reconcile_locked(session, study)
+            status = test.status
+        self.bus.notify()
+        raise queue.InvalidTest(test_id, status, failed)
+
+    def skip(self, study_id: int) -> None:
+        """needs_attention → running: the candidates that failed acceptance twice are given up.
+
+        Their queued tests become `failed` with the reason (so the candidate is scored
+        infeasible, "no measurement") and the study continues.
+        """
+        with self.db.session() as session:
+            study = self._lock_study(session, study_id)
+            if study.status != "needs_attention":
+                raise IllegalTransition(
+                    f"study {study.id} is {study.status}: skip applies only to needs_attention"
+                )
+            twice = (
+                select(InvalidResult.candidate_id)
+                .join(TestJob, TestJob.id == InvalidResult.test_id)
+                .where(TestJob.study_id == study.id)
+                .group_by(InvalidResult.candidate_id)
+                .having(func.count() >= 2)
+            )
+            tests = session.execute(
+                select(TestJob).where(
+                    TestJob.study_id == study.id,
+                    TestJob.status == queue.QUEUED,
+                    TestJob.candidate_id.in_(twice),
+                )
+            ).scalars()
+            now = utcnow()
+            for test in tests:
+                last = session.execute(
+                    select(InvalidResult.reason)
+                    .where(InvalidResult.candidate_id == test.candidate_id)
+                    .order_by(InvalidResult.id.desc())
+                    .limit(1)
+                ).scalar()
+                test.status = queue.FAILED
+                test.finished_at = now
+                test.lease_token = None
+                test.fail_reason = f"skipped by operator after failing acceptance: {last}"
+                emit(
+                    session,
+                    "test.skipped",
+                    study.id,
+                    {"test_id": test.id, "reason": test.fail_reason},
+                )
+            self._transition(session, study, "running", "candidate skipped by operator")
+            self._reconcile_locked(session, study)
+        self.bus.notify()
 
     def _claim_after(self, agent_id: int, user_id: int | None) -> dict[str, Any]:
         """`claim` for an upload that asked for its next job: {"next"} (+ "claim_error")."""

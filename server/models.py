@@ -24,6 +24,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    true,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -195,6 +196,31 @@ class Result(Base):
     agent_metrics: Mapped[dict[str, Any]] = mapped_column(JSON)
     tracking: Mapped[dict[str, Any]] = mapped_column(JSON)
     timing: Mapped[dict[str, Any]] = mapped_column(JSON)
+    safety_events: Mapped[list[Any]] = mapped_column(JSON)
+    blob_sha256: Mapped[str] = mapped_column(String(64))
+    bytes: Mapped[int] = mapped_column(BigInteger)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    # the server's validity verdict (rtho.validity): a refused test is accepted but not valid
+    valid: Mapped[bool] = mapped_column(Boolean, default=True, server_default=true())
+    failed: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True)
+
+
+class InvalidResult(Base):
+    """An upload the verdict refused: kept with its reason, never scored; the test re-ran."""
+
+    __tablename__ = "invalid_results"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    test_id: Mapped[int] = mapped_column(ForeignKey("tests.id", ondelete="CASCADE"), index=True)
+    candidate_id: Mapped[int] = mapped_column(
+        ForeignKey("candidates.id", ondelete="CASCADE"), index=True
+    )
+    lease_token: Mapped[str] = mapped_column(String(64))
+    attempt: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(20))
+    reason: Mapped[str] = mapped_column(Text)
+    failed: Mapped[list[Any]] = mapped_column(JSON)
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON)
+    tracking: Mapped[dict[str, Any]] = mapped_column(JSON)
     safety_events: Mapped[list[Any]] = mapped_column(JSON)
     blob_sha256: Mapped[str] = mapped_column(String(64))
     bytes: Mapped[int] = mapped_column(BigInteger)

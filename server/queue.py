@@ -72,6 +72,25 @@ class BadResult(QueueError):
     status = 422
 
 
+class InvalidTest(BadResult):
+    """An upload the validity verdict refused (HTTP 422): kept as an invalid result, the test
+    re-queued (or failed on its last attempt). `detail` names every failed check."""
+
+    def __init__(self, test_id: int, status: str, failed: list[dict[str, Any]]) -> None:
+        reason = "; ".join(str(c["message"]) for c in failed)
+        then = "re-queued" if status == QUEUED else status
+        super().__init__(f"test {test_id} is not valid ({then}): {reason}")
+        self.detail = [
+            {
+                "type": "invalid_test",
+                "loc": ["body", "channels", c["check"]],
+                "msg": f"{c['message']} (test {then})",
+                **c,
+            }
+            for c in failed
+        ]
+
+
 @dataclass(frozen=True)
 class Claimed:
     """A freshly claimed test row and its lease (the row's job fields come back with it)."""
@@ -214,7 +233,7 @@ class LeaseHolder(Protocol):
     lease_token: str | None
 
 
-def _check_lease(test: LeaseHolder, lease_token: str, allow_requeued: bool = False) -> None:
+def check_lease(test: LeaseHolder, lease_token: str, allow_requeued: bool = False) -> None:
     ok_status = test.status == CLAIMED or (allow_requeued and test.status == QUEUED)
     if not ok_status or test.lease_token is None:
         raise LeaseError(
@@ -233,7 +252,7 @@ def heartbeat(
     With `revive`, a test re-queued after its lease expired but not re-claimed since is claimed
     again by the same holder (same token).
     """
-    _check_lease(test, lease_token, allow_requeued=revive)
+    check_lease(test, lease_token, allow_requeued=revive)
     now = utcnow()
     if test.status == QUEUED:
         test.status = CLAIMED
@@ -251,7 +270,7 @@ def release(test: TestJob, lease_token: str, *, refund_attempt: bool, cancel: bo
 
     A test already re-queued by lease expiry (token still current) is simply released.
     """
-    _check_lease(test, lease_token, allow_requeued=True)
+    check_lease(test, lease_token, allow_requeued=True)
     if test.status == QUEUED:
         refund_attempt = False  # the expiry already put it back; its claim stays counted
     test.status = CANCELLED if cancel else QUEUED
@@ -282,13 +301,16 @@ def accept_result(
     store_blob: Any,
     metrics: dict[str, Any],
     digest: str | None = None,
+    failed: list[dict[str, Any]] | None = None,
 ) -> bool:
     """Record the result of `test` (a `lock_for_result` row, held with meta["lease_token"])
     exactly once; True if it was already there (an identical repeat: nothing written).
 
     `store_blob(bytes, sha256) -> sha256` writes the channels; `metrics` are the server's own,
     recomputed from the channels; `digest` is the blob's sha256 when the caller already
-    computed it from these very bytes. Prebuilt Core statements only (hot path).
+    computed it from these very bytes; `failed` the checks its verdict failed (a refused
+    test's; a result with failed checks is stored as not valid). Prebuilt Core statements only
+    (hot path).
     """
     token = str(meta.get("lease_token") or "")
     digest = digest or hashlib.sha256(blob).hexdigest()
@@ -299,7 +321,7 @@ def accept_result(
         raise LeaseError(
             f"test {test.id} already has a result (from another lease or with different channels)"
         )
-    _check_lease(test, token, allow_requeued=True)
+    check_lease(test, token, allow_requeued=True)
     sha = store_blob(blob, digest)
     now = utcnow()
     conn.execute(
@@ -317,6 +339,8 @@ def accept_result(
             "blob_sha256": sha,
             "bytes": len(blob),
             "created_at": now,
+            "valid": not failed,
+            "failed": list(failed or []),
         },
     )
     conn.execute(_MARK_DONE, {"tid": test.id, "sha": sha, "now": now})

@@ -14,7 +14,7 @@ from rtho.optimizers.base import Evaluation, better
 from rtho.spec import StudySpec, seeded_spec
 from server.api.deps import DbId, Operator, State, Viewer, field_error, validation_error
 from server.engine import decode_json
-from server.models import Candidate, Record, Result, Study, TestJob
+from server.models import Candidate, InvalidResult, Record, Result, Study, TestJob
 
 router = APIRouter(prefix="/api/studies", tags=["studies"])
 
@@ -168,6 +168,7 @@ def tests(study_id: DbId, _: Viewer, state: State) -> list[dict[str, Any]]:
             .where(TestJob.study_id == study_id)
             .order_by(TestJob.id)
         ).all()
+        invalid = latest_invalid(session, study_id)
         return [
             {
                 "id": t.id,
@@ -185,9 +186,39 @@ def tests(study_id: DbId, _: Viewer, state: State) -> list[dict[str, Any]]:
                 "fail_reason": t.fail_reason,
                 "result_status": r.status if r else None,
                 "metrics": r.metrics if r else None,
+                **verdict_of(r, invalid.get(t.id)),
             }
             for t, r in rows
         ]
+
+
+def latest_invalid(session: Session, study_id: int) -> dict[int, tuple[int, InvalidResult]]:
+    """test id -> (how many invalid uploads it had, the latest one), for a study."""
+    rows = session.execute(
+        select(InvalidResult)
+        .join(TestJob, TestJob.id == InvalidResult.test_id)
+        .where(TestJob.study_id == study_id)
+        .order_by(InvalidResult.id)
+    ).scalars()
+    out: dict[int, tuple[int, InvalidResult]] = {}
+    for row in rows:
+        out[row.test_id] = (out.get(row.test_id, (0, row))[0] + 1, row)
+    return out
+
+
+def verdict_of(result: Result | None, invalid: tuple[int, InvalidResult] | None) -> dict[str, Any]:
+    """`valid` and `failed` of a test: its accepted result's verdict, else its latest invalid
+    upload's (None while nothing was uploaded); `invalid_uploads` counts the refused ones."""
+    count = invalid[0] if invalid else 0
+    if result is not None:
+        return {
+            "valid": bool(result.valid),
+            "failed": result.failed or [],
+            "invalid_uploads": count,
+        }
+    if invalid is not None:
+        return {"valid": False, "failed": invalid[1].failed, "invalid_uploads": count}
+    return {"valid": None, "failed": [], "invalid_uploads": 0}
 
 
 @router.get("/{study_id}/history")
@@ -293,6 +324,14 @@ def pause(
 def resume(study_id: DbId, _: Operator, state: State) -> dict[str, Any]:
     """Continue a paused study exactly where its optimizer stood."""
     state.engine.resume(study_id)
+    return get_study(study_id, _, state)
+
+
+@router.post("/{study_id}/skip")
+def skip(study_id: DbId, _: Operator, state: State) -> dict[str, Any]:
+    """needs_attention → running, giving up the candidate that failed acceptance twice (its
+    tests fail with the reason; it is scored infeasible). 409 in any other state."""
+    state.engine.skip(study_id)
     return get_study(study_id, _, state)
 
 

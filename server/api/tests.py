@@ -22,9 +22,10 @@ from server.api.deps import (
     field_error,
     validation_error,
 )
+from server.api.studies import verdict_of
 from server.client import ResultMeta
-from server.engine import json_safe
-from server.models import Result, TestJob
+from server.engine import decode_json, json_safe
+from server.models import InvalidResult, Result, TestJob
 
 router = APIRouter(prefix="/api/tests", tags=["tests"])
 
@@ -41,7 +42,7 @@ class InterruptedBody(LeaseBody):
     reason: str = Field(default="interrupted", max_length=2000)
 
 
-def _result(state: AppState, test_id: int) -> tuple[TestJob, Result | None]:
+def _result(state: AppState, test_id: int) -> tuple[TestJob, Result | None, list[InvalidResult]]:
     with state.db.read_session() as session:
         test = session.get(TestJob, test_id)
         if test is None:
@@ -49,13 +50,21 @@ def _result(state: AppState, test_id: int) -> tuple[TestJob, Result | None]:
         result = session.execute(
             select(Result).where(Result.test_id == test_id)
         ).scalar_one_or_none()
-        return test, result
+        invalid = list(
+            session.execute(
+                select(InvalidResult)
+                .where(InvalidResult.test_id == test_id)
+                .order_by(InvalidResult.id)
+            ).scalars()
+        )
+        return test, result, invalid
 
 
 @router.get("/{test_id}")
 def get_test(test_id: DbId, _: Viewer, state: State) -> dict[str, Any]:
-    """The test and its result (server metrics, tracking, timing, safety events)."""
-    test, result = _result(state, test_id)
+    """The test, its result (server metrics, tracking, timing, safety events) and verdict, and
+    every upload the verdict refused (`invalid_results`, oldest first)."""
+    test, result, invalid = _result(state, test_id)
     out: dict[str, Any] = {
         "id": test.id,
         "study_id": test.study_id,
@@ -73,7 +82,22 @@ def get_test(test_id: DbId, _: Viewer, state: State) -> dict[str, Any]:
         "agent_id": test.agent_id,
         "lease_expires_at": test.lease_expires_at.isoformat() if test.lease_expires_at else None,
         "fail_reason": test.fail_reason,
+        **verdict_of(result, (len(invalid), invalid[-1]) if invalid else None),
         "result": None,
+        "invalid_results": [
+            {
+                "attempt": row.attempt,
+                "status": row.status,
+                "reason": row.reason,
+                "failed": decode_json(row.failed),
+                "metrics": decode_json(row.metrics),
+                "safety_events": decode_json(row.safety_events),
+                "channels_sha256": row.blob_sha256,
+                "bytes": row.bytes,
+                "created_at": row.created_at.isoformat(),
+            }
+            for row in invalid
+        ],
     }
     if result is not None:
         out["result"] = {
@@ -87,6 +111,8 @@ def get_test(test_id: DbId, _: Viewer, state: State) -> dict[str, Any]:
             "channels_sha256": result.blob_sha256,
             "bytes": result.bytes,
             "created_at": result.created_at.isoformat(),
+            "valid": bool(result.valid),
+            "failed": result.failed or [],
         }
     return out
 
@@ -100,11 +126,12 @@ def channels(
     _: Viewer,
     state: State,
 ) -> Response | dict[str, Any]:
-    """Measured channels as CSV, the lossless NPZ, or JSON (decimated with max_points)."""
-    test, result = _result(state, test_id)
-    if result is None:
+    """Measured channels as CSV, the lossless NPZ, or JSON (decimated with max_points): the
+    accepted result's, or while there is none the latest invalid upload's."""
+    test, result, invalid = _result(state, test_id)
+    if result is None and not invalid:
         raise HTTPException(404, f"test {test_id} has no result yet (status {test.status})")
-    blob = state.blobs.get(result.blob_sha256)
+    blob = state.blobs.get(result.blob_sha256 if result is not None else invalid[-1].blob_sha256)
     filename = f"test-{test_id}-channels"
     if format == "npz":
         return Response(

@@ -118,7 +118,11 @@ def _sha(blob: bytes) -> str:
 
 
 def _corruptions(good: bytes, job: dict[str, Any]) -> list[tuple[str, str, bytes, str]]:
-    """(case, meta, channels bytes, a phrase the refusal must contain)."""
+    """(case, meta, channels bytes, a phrase the refusal must contain).
+
+    Unreadable uploads only: readable channels that fail the validity verdict (too short, a
+    channel missing, ...) are kept as invalid results (tests/integration/test_validity_api.py).
+    """
     flipped = bytearray(good)
     flipped[len(good) // 2] ^= 0xFF
     truncated = good[: len(good) // 2]
@@ -129,9 +133,6 @@ def _corruptions(good: bytes, job: dict[str, Any]) -> list[tuple[str, str, bytes
         zf.writestr("hello.txt", "not channels")
     plain_npz = io.BytesIO()
     np.savez(plain_npz, x=np.arange(10.0))
-    only_time = Channels(dt=1 / 256)
-    only_time.add("t", np.arange(64) / 256, "s")
-    only_t = only_time.to_npz_bytes()
     empty = b""
     return [
         ("checksum of other bytes", _meta(job, _sha(b"x")), good, "does not match"),
@@ -150,7 +151,6 @@ def _corruptions(good: bytes, job: dict[str, Any]) -> list[tuple[str, str, bytes
             plain_npz.getvalue(),
             "channels",
         ),
-        ("no responses", _meta(job, _sha(only_t)), only_t, "channels"),
         ("empty file", _meta(job, _sha(empty)), empty, "channels"),
         ("no checksum", _meta(job, None), good, "channels_sha256"),
         ("meta not JSON", "{lease", good, "meta"),

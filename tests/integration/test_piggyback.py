@@ -39,7 +39,7 @@ def engine(settings: Settings) -> Iterator[Engine]:
 
 
 def _meta_blob(make_channels: Any, job: dict[str, Any]) -> tuple[dict[str, Any], bytes]:
-    blob = make_channels(job["params"]).to_npz_bytes()
+    blob = make_channels(job).to_npz_bytes()
     meta = {
         "lease_token": job["lease_token"],
         "status": "completed",

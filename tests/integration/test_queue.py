@@ -55,8 +55,8 @@ def engine(settings: Settings) -> Iterator[Engine]:
     eng.db.dispose()
 
 
-def _fake(params: dict[str, float], seed: int = 0) -> Any:
-    return _FAKE[0](params, seed)
+def _fake(job: Any, seed: int = 0) -> Any:
+    return _FAKE[0](job, seed)
 
 
 _FAKE: list[Any] = []
@@ -70,7 +70,7 @@ def _channels(make_channels: Any) -> None:
 def _upload(
     eng: Engine, job: dict[str, Any], token: str | None = None, seed: int = 0
 ) -> dict[str, Any]:
-    blob = _fake(job["params"], seed).to_npz_bytes()
+    blob = _fake(job, seed).to_npz_bytes()
 
     meta = {
         "lease_token": token or job["lease_token"],
@@ -185,7 +185,7 @@ def test_bad_uploads_are_rejected(engine: Engine) -> None:
     agent = engine.register_agent("rig", "numerical", {}, None)
     job = engine.claim(agent)
     assert job is not None
-    blob = _fake(job["params"]).to_npz_bytes()
+    blob = _fake(job).to_npz_bytes()
     with pytest.raises(queue.BadResult, match="does not match"):
         engine.verify_upload({"lease_token": job["lease_token"], "channels_sha256": "0" * 64}, blob)
     junk = b"not an npz"

@@ -38,7 +38,7 @@ def _run_until_done(
         if job is None:
             time.sleep(0.05)
             continue
-        blob = make_channels(job.params).to_npz_bytes()
+        blob = make_channels(job).to_npz_bytes()
         meta = ResultMeta(
             lease_token=job.lease_token,
             status="completed",

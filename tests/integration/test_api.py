@@ -72,6 +72,7 @@ def test_role_matrix(client: TestClient, tokens: dict[str, str]) -> None:
         ("GET", f"/api/studies/{sid}/history", {}, "viewer"),
         ("POST", f"/api/studies/{sid}/pause", {"json": {"mode": "deferred"}}, "operator"),
         ("POST", f"/api/studies/{sid}/resume", {}, "operator"),
+        ("POST", f"/api/studies/{sid}/skip", {}, "operator"),
         ("GET", f"/api/tests/{test_id}", {}, "viewer"),
         ("GET", f"/api/tests/{test_id}/channels", {}, "viewer"),
         ("GET", "/api/records", {}, "viewer"),

@@ -121,6 +121,17 @@ def setup_logging(agent_name: str, level: int = logging.INFO) -> _ContextFilter:
 CLAIM_WAIT_S = 1.0
 
 
+def invalid_checks(exc: ApiError) -> list[str]:
+    """The failed checks' messages of a 422 from the server's validity verdict ([] otherwise)."""
+    if exc.status != 422 or not isinstance(exc.detail, list):
+        return []
+    return [
+        str(d.get("msg"))
+        for d in exc.detail
+        if isinstance(d, dict) and d.get("type") == "invalid_test"
+    ]
+
+
 @dataclass
 class Backoff:
     """Exponential backoff with jitter ("equal jitter": half fixed, half random), in seconds."""
@@ -525,6 +536,15 @@ class Agent:
                     self.outbox.acknowledge(entry)
                     continue
                 dest = self.outbox.reject(entry, str(exc))
+                checks = invalid_checks(exc)
+                if checks:  # the validity verdict: the server kept it and re-queued the test
+                    self.log.error(
+                        "the server judged test %s not valid and re-queued it: %s; kept in %s",
+                        entry.test_id,
+                        "; ".join(checks),
+                        dest,
+                    )
+                    continue
                 self.log.error(
                     "server refused the result of test %s (%s); kept in %s",
                     entry.test_id,

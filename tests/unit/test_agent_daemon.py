@@ -186,3 +186,30 @@ def test_full_daemon_run_against_a_fake_server(tmp_path: Path) -> None:
     assert states[:3] == ["uploading", "idle", "claiming"]
     assert states[-2:] == ["stopping", "stopped"]
     assert agent.outbox.pending() == []
+
+
+def test_an_invalid_test_422_is_dropped_from_the_outbox_and_logged_once(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    calls: list[str] = []
+    detail = [
+        {
+            "type": "invalid_test",
+            "loc": ["body", "channels", "samples"],
+            "msg": "samples: 3 samples, the job needs 13750 (±1) (test re-queued)",
+            "check": "samples",
+        }
+    ]
+
+    def refuse(request: httpx.Request) -> httpx.Response:
+        calls.append(request.url.path)
+        return httpx.Response(422, json={"detail": detail})
+
+    agent = mock_agent(tmp_path, refuse)
+    agent.outbox.put_result(6, "lease", {"status": "completed"}, tiny_npz())
+    with caplog.at_level(logging.ERROR):
+        assert agent.flush_outbox() is True
+        assert agent.flush_outbox() is True  # nothing left to retry
+    assert calls == ["/api/tests/6/result"]
+    assert agent.outbox.pending() == [] and len(agent.outbox.rejected()) == 1
+    assert "not valid and re-queued it: samples: 3 samples" in caplog.text

@@ -29,6 +29,10 @@ LAZY_COMMANDS: dict[str, tuple[str, str]] = {
     "agent": ("rig_agent.cli:agent", "Run a rig agent that pulls tests and runs them on a rig."),
     "db": ("server.cli:db", "Database maintenance (migrations)."),
     "token": ("server.cli:token", "Create and list API tokens."),
+    "study": (
+        "server.study_cli:study",
+        "Operate studies on a server: list, show (with verdicts), pause, resume, skip, stop.",
+    ),
     "simulate": ("rtho.commands:simulate", "Run one design under one record and print JSON."),
     "optimize": ("rtho.commands:optimize", "Run a whole study in-process (OPT-SIM)."),
     "identify": ("rtho.commands:identify", "Identify a rig's plant from a white-noise test."),

@@ -16,6 +16,7 @@ import json
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -341,3 +342,29 @@ def test_every_illegal_move_into_or_out_of_needs_attention_is_refused(
             session.rollback()
     finally:
         engine.db.dispose()
+
+
+def test_the_cli_shows_the_verdicts_and_skips(
+    settings: Settings, tokens: dict[str, str], make_channels: Any
+) -> None:
+    from click.testing import CliRunner
+    from support.live import LiveServer
+
+    from rtho.cli import main
+
+    app = create_app(settings.model_copy(update={"max_attempts": 5}))
+    with LiveServer(app) as live, httpx.Client(base_url=live.url, timeout=30) as http:
+        sid, agent = _fake_study(http, tokens, make_channels)
+        _fail_twice(http, tokens, agent, make_channels)
+        base = ["--server", live.url, "--token", tokens["operator"]]
+        runner = CliRunner()
+        shown = runner.invoke(main, ["study", "show", str(sid), *base])
+        assert shown.exit_code == 0, shown.output
+        assert "needs_attention" in shown.output
+        assert "INVALID, 2 invalid upload(s) (samples:" in shown.output
+        skipped = runner.invoke(main, ["study", "skip", str(sid), *base])
+        assert skipped.exit_code == 0 and ": running," in skipped.output, skipped.output
+        again = runner.invoke(main, ["study", "skip", str(sid), *base])
+        assert again.exit_code != 0 and "409" in again.output
+        stopped = runner.invoke(main, ["study", "stop", str(sid), *base])
+        assert stopped.exit_code == 0 and "stopped" in stopped.output, stopped.output

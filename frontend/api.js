@@ -82,6 +82,7 @@ export const api = {
   history: (id) => request("GET", `/api/studies/${id}/history`),
   pause: (id, mode) => request("POST", `/api/studies/${id}/pause`, { json: { mode } }),
   resume: (id) => request("POST", `/api/studies/${id}/resume`),
+  skip: (id) => request("POST", `/api/studies/${id}/skip`),
   stop: (id) => request("POST", `/api/studies/${id}/stop`),
   test: (id) => request("GET", `/api/tests/${id}`),
   channels: (id, maxPoints = 4000) =>

@@ -48,6 +48,8 @@ def _print_study(study: dict[str, Any]) -> None:
         f"{study['generation']}, tests {progress.get('done', 0)}/{progress.get('total', 0)}, "
         f"best {best.get('objective')} at {best.get('params')}"
     )
+    if study.get("attention"):
+        click.echo(f"  needs attention: {study['attention']}")
 
 
 @click.group()

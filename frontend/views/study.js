@@ -11,8 +11,9 @@ import { bestObjective, statusBadge } from "./studies.js";
 // Which controls each study state allows (server state machine, docs/ARCHITECTURE.md).
 const ALLOWED = {
   pause: ["running"],
-  resume: ["paused"],
-  stop: ["created", "running", "pausing", "paused"],
+  resume: ["paused", "needs_attention"],
+  skip: ["needs_attention"],
+  stop: ["created", "running", "pausing", "paused", "needs_attention"],
 };
 
 // SSE kinds the dashboard listens to, and which parts of the page each one touches.
@@ -53,6 +54,7 @@ export async function renderStudy(view, idText) {
     pauseDeferred: el("button", { id: "btn-pause-deferred", "data-testid": "btn-pause-deferred", type: "button", text: "Pause (after running tests)" }),
     pauseImmediate: el("button", { id: "btn-pause-immediate", "data-testid": "btn-pause-immediate", type: "button", text: "Pause now" }),
     resume: el("button", { id: "btn-resume", "data-testid": "btn-resume", type: "button", class: "primary", text: "Resume" }),
+    skip: el("button", { id: "btn-skip", "data-testid": "btn-skip", type: "button", text: "Skip candidate" }),
     stop: el("button", { id: "btn-stop", "data-testid": "btn-stop", type: "button", class: "danger", text: "Stop" }),
   };
   const controls = operate ? el("div", { id: "study-controls", "data-testid": "study-controls", class: "controls" }, Object.values(buttons)) : null;
@@ -79,7 +81,7 @@ export async function renderStudy(view, idText) {
   const testsTable = el(
     "table",
     { id: "tests-table", "data-testid": "tests-table", class: "list" },
-    el("thead", {}, el("tr", {}, ["Test", "Gen.", "Cand.", "Record", "Status", "Attempts", "Agent", "Peak acc. m/s²", "Peak drift m"].map((h) => el("th", { text: h })))),
+    el("thead", {}, el("tr", {}, ["Test", "Gen.", "Cand.", "Record", "Status", "Valid", "Attempts", "Agent", "Peak acc. m/s²", "Peak drift m"].map((h) => el("th", { text: h })))),
     testsBody,
   );
   const agentsBody = el("tbody", { id: "agents-body" });
@@ -132,6 +134,8 @@ export async function renderStudy(view, idText) {
     buttons.pauseImmediate.addEventListener("click", () =>
       act("Pause now", "Pause immediately? Running tests are stopped safely and re-run on resume.", () => api.pause(id, "immediate")));
     buttons.resume.addEventListener("click", () => act("Resume", "Resume the study?", () => api.resume(id)));
+    buttons.skip.addEventListener("click", () =>
+      act("Skip", "Give up the candidate that failed acceptance? It is scored infeasible with the reason.", () => api.skip(id)));
     buttons.stop.addEventListener("click", () =>
       act("Stop", "Stop the study for good? It cannot be resumed.", () => api.stop(id)));
   }
@@ -149,11 +153,12 @@ export async function renderStudy(view, idText) {
     const total = s.progress?.total ?? s.tests_total ?? 0;
     progressText.textContent = `tests ${done}/${total}`;
     generationText.textContent = `generation ${s.generation ?? "—"} · ${s.spec?.optimizer?.name ?? ""} · ${s.mode}`;
-    stopReason.textContent = s.stop_reason ? `stop reason: ${s.stop_reason}` : "";
+    stopReason.textContent = s.attention ? `needs attention: ${s.attention} (resume re-runs it, skip gives it up)` : s.stop_reason ? `stop reason: ${s.stop_reason}` : "";
     if (operate) {
       buttons.pauseDeferred.disabled = !ALLOWED.pause.includes(s.status);
       buttons.pauseImmediate.disabled = !ALLOWED.pause.includes(s.status);
       buttons.resume.disabled = !ALLOWED.resume.includes(s.status);
+      buttons.skip.disabled = !ALLOWED.skip.includes(s.status);
       buttons.stop.disabled = !ALLOWED.stop.includes(s.status);
     }
     matrixCard.hidden = s.spec?.optimizer?.name !== "grid";
@@ -278,6 +283,9 @@ export async function renderStudy(view, idText) {
         el("td", { text: t.candidate_index ?? cands.get(t.candidate_id)?.index ?? t.candidate_id }),
         el("td", { text: t.record_id ?? records[t.record_index] ?? t.record_index }),
         el("td", {}, el("span", { class: `badge status-${t.status}`, text: t.status })),
+        el("td", { "data-testid": `test-valid-${t.id}`, title: (t.failed || []).map((c) => c.message).join("; ") },
+          t.valid === null || t.valid === undefined ? "—" : t.valid ? "valid" : `invalid: ${(t.failed || []).map((c) => c.check).join(", ")}`,
+          t.invalid_uploads ? ` (${t.invalid_uploads} refused)` : ""),
         el("td", { text: t.attempts }),
         el("td", { text: t.agent_id ?? "—" }),
         el("td", { text: fmt(t.metrics?.peak_abs_acc) }),

@@ -68,7 +68,17 @@ export async function renderTest(view, idText) {
     result.reason ? ` · reason: ${result.reason}` : "",
   );
 
+  const checks = (list) => el("ul", { class: "log" }, (list || []).map((c) => el("li", { text: c.message ?? c.check })));
   tables.append(
+    el(
+      "section",
+      { class: "card", id: "test-validity", "data-testid": "test-validity" },
+      el("h2", { text: "Validity (the server's verdict)" }),
+      el("p", { "data-testid": "test-valid", text: test.valid === true ? "valid" : test.valid === false ? "not valid" : "not judged yet" }),
+      test.failed?.length ? checks(test.failed) : null,
+      ...(test.invalid_results || []).map((r) =>
+        el("div", { class: "muted", "data-testid": "invalid-upload" }, `refused upload, attempt ${r.attempt} (${r.status}): `, checks(r.failed))),
+    ),
     el("section", { class: "card" }, el("h2", { text: "Metrics" }), kvTable(result.metrics, "metrics-table")),
     el("section", { class: "card" }, el("h2", { text: "Tracking criteria" }), kvTable(result.tracking, "tracking-table")),
     el("section", { class: "card" }, el("h2", { text: "Timing statistics" }), kvTable(result.timing, "timing-table")),
@@ -82,7 +92,7 @@ export async function renderTest(view, idText) {
     ),
   );
 
-  if (test.status !== "done" && !result.metrics) {
+  if (test.status !== "done" && !result.metrics && !test.invalid_results?.length) {
     plots.append(el("p", { class: "muted", id: "no-channels", text: "No measured channels yet." }));
     return;
   }

@@ -34,6 +34,20 @@ def _progress(session: Session, study: Study) -> dict[str, int]:
     return {"done": int(done), "total": int(study.tests_total)}
 
 
+def _attention(session: Session, study: Study) -> str | None:
+    """Why a needs_attention study waits: its latest invalid upload's test and reason."""
+    if study.status != "needs_attention":
+        return None
+    row = session.execute(
+        select(InvalidResult.test_id, InvalidResult.reason)
+        .join(TestJob, TestJob.id == InvalidResult.test_id)
+        .where(TestJob.study_id == study.id)
+        .order_by(InvalidResult.id.desc())
+        .limit(1)
+    ).first()
+    return f"test {row.test_id} failed acceptance again: {row.reason}" if row else None
+
+
 def study_summary(session: Session, study: Study) -> dict[str, Any]:
     """The list form of a study."""
     return {
@@ -48,6 +62,7 @@ def study_summary(session: Session, study: Study) -> dict[str, Any]:
         "progress": _progress(session, study),
         "best": study.best,
         "stop_reason": study.stop_reason,
+        "attention": _attention(session, study),
         "created_at": study.created_at.isoformat(),
         "updated_at": study.updated_at.isoformat(),
     }

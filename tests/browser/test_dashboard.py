@@ -428,3 +428,72 @@ def test_spec_file_upload(stack: Stack, page: tuple[Any, Console], tmp_path: Pat
     pg.wait_for_url(re.compile(r".*#/study/\d+$"))
     pg.wait_for_selector("#study-title:has-text('from-file')")
     console.check(allow=("status of 422",))
+
+
+def _fail_acceptance_twice(stack: Stack) -> int:
+    """A case-2 RTHS study (no agent of its rig kind runs here) whose first test an API client
+    uploads truncated twice: the study then needs attention."""
+    import hashlib
+    import json
+
+    import numpy as np
+
+    from rtho.channels import Channels
+
+    with stack.api(stack.admin_token) as admin:
+        spec = {
+            "name": "browser-attention",
+            "case": "five-story-mr",
+            "mode": "rths",
+            "rate_hz": 256,
+            "optimizer": {"name": "pso", "seed": 1, "settings": {"swarm_size": 2}},
+        }
+        sid = int(admin.post("/api/studies", json=spec).json()["id"])
+        token = admin.post("/api/tokens", json={"name": "mr-fake", "role": "agent"}).json()
+    with stack.api(token["token"]) as agent:
+        aid = agent.post(
+            "/api/agents/register", json={"name": "mr-fake", "rig_kind": "sim-actuator-mr"}
+        ).json()["agent_id"]
+        short = Channels(dt=1 / 256)
+        short.add("t", np.arange(3) / 256, "s")
+        blob = short.to_npz_bytes()
+        for _ in range(2):
+            job = agent.post(f"/api/agents/{aid}/claim").json()
+            meta = {
+                "lease_token": job["lease_token"],
+                "status": "completed",
+                "channels_sha256": hashlib.sha256(blob).hexdigest(),
+            }
+            r = agent.post(
+                f"/api/tests/{job['test_id']}/result",
+                data={"meta": json.dumps(meta)},
+                files={"channels": ("c.npz", blob)},
+            )
+            assert r.status_code == 422, r.text
+    return sid
+
+
+def test_needs_attention_skip_and_stop_from_the_dashboard(
+    stack: Stack, page: tuple[Any, Console], artifacts: Path
+) -> None:
+    pg, console = page
+    sid = _fail_acceptance_twice(stack)
+    sign_in(pg, stack, stack.admin_token)
+    pg.goto(f"{stack.url}/#/study/{sid}")
+    assert wait_status(pg, ("needs_attention",), 30) == "needs_attention"
+    assert "needs attention: test" in pg.locator("#study-stop-reason").inner_text()
+    pg.wait_for_selector("#btn-skip:not([disabled])")
+    assert not pg.locator("#btn-resume").is_disabled()
+    assert pg.locator("#btn-pause-deferred").is_disabled()
+    pg.wait_for_function(
+        "() => [...document.querySelectorAll('[data-testid^=test-valid-]')]"
+        ".some((e) => e.textContent.includes('invalid: channels, samples (2 refused)'))",
+        timeout=30_000,
+    )
+    screenshot(pg, artifacts, "study-needs-attention")
+    confirm(pg, "#btn-skip")
+    assert wait_status(pg, ("running",), 30) == "running"
+    assert pg.locator("#btn-skip").is_disabled()
+    confirm(pg, "#btn-stop")
+    assert wait_status(pg, ("stopped",), 60) == "stopped"
+    console.check()

@@ -262,6 +262,8 @@ def test_needs_attention_resume_reruns_the_candidate(
     tid = _fail_twice(client, tokens, agent, make_channels)
     assert _status(client, tokens, sid) == "needs_attention"
     assert _claim(client, tokens["agent"], agent) is None  # nothing new is handed out
+    held = client.get(f"/api/studies/{sid}", headers=op).json()
+    assert f"test {tid} failed acceptance again: samples:" in held["attention"]
     events = client.get(f"/api/events/log?study_id={sid}", headers=op).json()
     why = [
         e for e in events if e["kind"] == "study.status" and e["payload"]["to"] == "needs_attention"

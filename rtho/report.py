@@ -108,6 +108,11 @@ def check_study(study: dict[str, Any], role: str = "study") -> dict[str, Any]:
             )
         gens.append(cands)
     n_tests = study.get("n_tests")
+    invalid = study.get("invalid_tests") or []
+    if not isinstance(invalid, list) or not all(
+        isinstance(t, dict) and isinstance(t.get("reason"), str) for t in invalid
+    ):
+        raise ValueError(f"{role}.invalid_tests: must be a list of {{test_id, reason, ...}}")
     return {
         "name": str(study["name"]),
         "mode": str(study.get("mode", "")),
@@ -120,6 +125,7 @@ def check_study(study: dict[str, Any], role: str = "study") -> dict[str, Any]:
         },
         "history": gens,
         "n_tests": None if n_tests is None else int(n_tests),
+        "invalid_tests": invalid,
     }
 
 
@@ -441,6 +447,18 @@ def render_report(
                 '<p class="note">Governing records (union of the worst per design): '
                 f"{html.escape(', '.join(m['governing']))}</p>"
             )
+    invalid_html = ""
+    if p["invalid_tests"]:
+        invalid_html = "<h2>Uploads the server judged not valid (never scored)</h2>" + _table_html(
+            ["test", "generation", "candidate", "attempt", "reason"],
+            [
+                [
+                    html.escape(str(t.get(k, "—")))
+                    for k in ("test_id", "generation", "candidate_index", "attempt", "reason")
+                ]
+                for t in p["invalid_tests"]
+            ],
+        )
     return (
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
         f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"
@@ -454,6 +472,7 @@ def render_report(
         + "<h2>Particle positions</h2>"
         + parts[1]
         + matrix_html
+        + invalid_html
         + "</body></html>\n"
     )
 

@@ -285,6 +285,22 @@ def _report_input(state: Any, study_id: int) -> dict[str, Any]:
         study = _study(session, study_id)
         name, mode, best = study.name, study.mode, study.best
         n_tests = _progress(session, study)["done"]
+        invalid = session.execute(
+            select(InvalidResult, TestJob.generation, TestJob.candidate_index)
+            .join(TestJob, TestJob.id == InvalidResult.test_id)
+            .where(TestJob.study_id == study_id)
+            .order_by(InvalidResult.id)
+        ).all()
+        invalid_tests = [
+            {
+                "test_id": row.test_id,
+                "generation": gen,
+                "candidate_index": cand,
+                "attempt": row.attempt,
+                "reason": row.reason,
+            }
+            for row, gen, cand in invalid
+        ]
     if not best:
         raise HTTPException(409, f"study {study_id} has no scored design yet")
     generations = history(study_id, None, state)  # type: ignore[arg-type]
@@ -302,6 +318,7 @@ def _report_input(state: Any, study_id: int) -> dict[str, Any]:
         "best": best,
         "history": rows,
         "n_tests": n_tests,
+        "invalid_tests": invalid_tests,
     }
 
 

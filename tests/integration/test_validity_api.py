@@ -303,6 +303,9 @@ def test_needs_attention_skip_scores_the_candidate_infeasible_with_the_reason(
     assert skipped["status"] == "failed" and skipped["objective"] is None
     assert skipped["feasible"] is False and "skipped by operator" in skipped["reason"]
     assert client.get(f"/api/studies/{sid}", headers=op).json()["generation"] == 1
+    page = client.get(f"/api/studies/{sid}/report", headers=op)
+    assert page.status_code == 200 and "judged not valid (never scored)" in page.text
+    assert page.text.count("samples: ") == 2  # both refused uploads, with their reason
 
 
 def test_needs_attention_stop_cancels_the_queue(

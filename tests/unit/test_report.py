@@ -156,3 +156,19 @@ def test_report_command_writes_the_page(tmp_path: Path) -> None:
     result = CliRunner().invoke(report, ["--study", str(bad), "--out", str(out)])
     assert result.exit_code != 0
     assert "not valid JSON" in result.output
+
+
+def test_invalid_uploads_are_listed_with_their_reasons() -> None:
+    bad = {
+        "test_id": 7,
+        "generation": 1,
+        "candidate_index": 0,
+        "attempt": 2,
+        "reason": "J2: RMS tracking error J2 19.8 % over its limit 5 %",
+    }
+    page = render_report({**RTHO, "invalid_tests": [bad]})
+    assert "judged not valid (never scored)" in page
+    assert "J2 19.8 % over its limit 5 %" in page
+    assert "judged not valid" not in render_report(RTHO)
+    with pytest.raises(ValueError, match="invalid_tests"):
+        render_report({**RTHO, "invalid_tests": [{"test_id": 1}]})

@@ -34,7 +34,8 @@ BENCHES: dict[str, tuple[list[str], list[str], float]] = {
     "paced": ([], ["--quick"], 0.14),
     "overhead": ([], ["--quick"], 0.24),
     "campaign": ([], ["--quick"], 0.40),
-    "memory": ([], ["--quick"], 0.09),
+    "memory": ([], ["--quick"], 0.07),
+    "verdict": ([], ["--quick"], 0.02),
     # quick forms: 4 RTHS tests per design for the mean objective (its own cached reference)
     "tests_until_stop": (
         ["--quick", "--repeats", "4"],

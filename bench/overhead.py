@@ -61,7 +61,8 @@ N_SAMPLES = 512  # 0.5 s of channels: small, so only orchestration is measured
 
 
 def small_channels(i: int) -> bytes:
-    """A distinct small channels file (NPZ) per index; its peaks vary with i."""
+    """A distinct small channels file (NPZ) per index; its peaks vary with i. It holds what
+    the server's verdict asks of a numerical case-1 test under `short_record()`."""
     from rtho.channels import Channels
 
     t = np.arange(N_SAMPLES) / RATE_HZ
@@ -73,16 +74,27 @@ def small_channels(i: int) -> bytes:
         ch.add(f"acc_{dof}", amp * (1 + k) * np.sin(2 * np.pi * 1.5 * t), "m/s²")
     ch.add("disp_base", 0.001 * amp * np.sin(2 * np.pi * 1.5 * t), "m")
     ch.add("disp_floor1", 0.0012 * amp * np.sin(2 * np.pi * 1.5 * t), "m")
+    ch.add("disp_floor2", 0.0013 * amp * np.sin(2 * np.pi * 1.5 * t), "m")
     return ch.to_npz_bytes()
 
 
-def study_spec(n_tests: int) -> dict[str, Any]:
+def short_record() -> tuple[str, bytes]:
+    """A 0.5-s two-column record at the loop rate (N_SAMPLES samples), so that the small
+    channels are a complete test of it (the server judges every upload against its record)."""
+    t = np.arange(N_SAMPLES) / RATE_HZ
+    acc = 0.5 * np.sin(2 * np.pi * 2.0 * t)
+    return "bench-0.5s.csv", "\n".join(
+        f"{a:.12f},{b:.6f}" for a, b in zip(t, acc, strict=True)
+    ).encode()
+
+
+def study_spec(n_tests: int, record_id: str = "LA02-standin") -> dict[str, Any]:
     """A numerical two-story PSO study of about n_tests tests (100 per generation)."""
     return {
         "name": f"bench overhead {n_tests}",
         "case": "two-story",
         "mode": "numerical",
-        "records": [{"id": "LA02-standin", "scale": 0.1}],
+        "records": [{"id": record_id, "scale": 0.1}],
         "optimizer": {
             "name": "pso",
             "seed": 0,
@@ -234,8 +246,9 @@ def run_rtho(
     out: list[dict[str, Any]] = []
     try:
         with RthoClient(server.base_url, token=op_token, timeout=30.0) as op:
+            record_id = op.upload_record(short_record())["id"]
             for n in agent_counts:
-                study = op.create_study(study_spec(20_000))
+                study = op.create_study(study_spec(20_000, record_id))
                 sid = int(study["id"])
                 t0 = time.monotonic()
                 jobs = [

@@ -298,7 +298,7 @@ def _completeness(ch: Channels, expected: Expectation, judge: _Judge) -> bool:
             unit="s",
         )
     if "t" in ch and n >= 2 and ch["t"].dtype.kind == "f":
-        t = np.asarray(ch["t"], dtype=np.float64)
+        t = ch["t"]
         d = np.diff(t)
         if not np.all(d > 0.0):
             judge.fail(
@@ -310,8 +310,12 @@ def _completeness(ch: Channels, expected: Expectation, judge: _Judge) -> bool:
                 unit="s",
             )
         elif rate_ok:
-            # float32 t holds k/rate to 24 bits: within a quarter step of k·step
-            off = float(np.max(np.abs(t - t[0] - np.arange(n) * step)))
+            # every step and the whole span within a quarter step of 1/rate (a float32 t
+            # holds k/rate to 24 bits: ≤ 4 µs off at 60 s)
+            off = max(
+                float(np.max(np.abs(d - step))),
+                abs(float(t[-1]) - float(t[0]) - (n - 1) * step),
+            )
             if off > 0.25 * step:
                 judge.fail(
                     "time",
@@ -345,8 +349,8 @@ def _plausibility(
     for name, rng in ranges.items():
         if name not in ch or ch[name].size == 0:
             continue
-        v = np.asarray(ch[name], dtype=np.float64)
-        lo, hi = float(np.nanmin(v)), float(np.nanmax(v))
+        v = ch[name]
+        lo, hi = float(np.min(v)), float(np.max(v))  # NaN: the finite check reports it
         if lo < rng.lower or hi > rng.upper:
             value, limit = (hi, rng.upper) if hi > rng.upper else (lo, rng.lower)
             judge.fail(

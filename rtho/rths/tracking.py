@@ -126,14 +126,15 @@ def interface_energy_error_pct(
     width = max(1, round(1.0 / (ENERGY_BAND_HZ * dt)))
     if n < width + 2:
         return math.nan
-    st = _boxcar(xt[:n], width)
-    se = _boxcar(xm[:n] - xt[:n], width)
+    # the increments of a boxcar average are (x[k + w] - x[k]) / w: no smoothed copy needed
+    dt_target = (xt[width:n] - xt[: n - width]) / width
+    d_error = (xm[width:n] - xm[: n - width]) / width - dt_target
     sf = _boxcar(f[:n], width)
     fm = 0.5 * (sf[1:] + sf[:-1])  # the force over each step (trapezoidal work)
-    work = float(np.sum(np.abs(fm * np.diff(st))))
+    work = float(np.sum(np.abs(fm * dt_target)))
     if not work > 0.0:
         return math.nan
-    return 100.0 * abs(float(np.dot(fm, np.diff(se)))) / work
+    return 100.0 * abs(float(np.dot(fm, d_error))) / work
 
 
 def _errors(measured: np.ndarray, reference: np.ndarray) -> tuple[float, float]:

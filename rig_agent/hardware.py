@@ -19,8 +19,11 @@ Packet layout (all little-endian)::
 Payloads:
 
     PREPARE     agent -> target  [rate_hz, n_steps, n_commands, n_measurements, seed,
-                                  stroke_m, velocity_m_s, force_n, sensor_noise, perturb]
-                                 (perturb: 0 = nominal plant, else the perturbation scale)
+                                  stroke_m, velocity_m_s, force_n, sensor_noise, perturb,
+                                  transport_delay_s, sensor_dropout_s, gain_error]
+                                 (perturb: 0 = nominal plant, else the perturbation scale;
+                                 the last three inject faults in a simulated target,
+                                 dropout -1 = none; a real target ignores them)
     ACK         target -> agent  [status, n_commands, n_measurements, rate_hz]
                                  status 0 ok, -1 counts mismatch, -2 not prepared, -3 bad packet
     COMMAND     agent -> target  the n_commands command values of step k (already limited)
@@ -379,6 +382,11 @@ class UdpRig:
             1.0 if options.get("sensor_noise", True) else 0.0,
             # the perturbation scale, 0 without perturbation (one slot: the protocol is unchanged)
             float(options.get("perturb_scale", 1.0)) if options.get("perturb_plant") else 0.0,
+            # fault injection of a simulated target (rtho.rths.rigs.FAULT_OPTIONS); a real
+            # target ignores slots 10-12. Dropout -1: none.
+            float(options.get("transport_delay_s") or 0.0),
+            -1.0 if options.get("sensor_dropout_s") is None else float(options["sensor_dropout_s"]),
+            float(options.get("gain_error") or 0.0),
         ]
         deadline = time.monotonic() + self.handshake_timeout_s
         ack = None

@@ -142,11 +142,16 @@ class SimTarget:
             if (n_c, n_m) != (len(self.rig.command_names), len(self.rig.measurement_names)):
                 self._ack(addr, pkt.sequence, AckStatus.COUNTS_MISMATCH)
                 return
-            options = {
+            options: dict[str, Any] = {
                 "sensor_noise": bool(v[8]),
                 "perturb_plant": bool(v[9]),
                 "perturb_scale": float(v[9]) or 1.0,  # the slot carries the scale, 0 = off
             }
+            if v.size >= 13:  # fault injection (rig_agent.hardware PREPARE slots 10-12)
+                options["transport_delay_s"] = float(v[10])
+                options["gain_error"] = float(v[12])
+                if v[11] >= 0.0:
+                    options["sensor_dropout_s"] = float(v[11])
             try:
                 self.rig.prepare(
                     RigSetup(

@@ -17,42 +17,60 @@ from typing import Any
 import click
 from pydantic import ValidationError
 
-from rtho.spec import CASES, StudySpec, load_spec
+from rtho.spec import CASES, RTHSOptions, StudySpec, check_params, load_spec
 
 
 def _parse_sets(case: str, pairs: tuple[str, ...]) -> dict[str, float]:
     """Parse `--set name=value` pairs into design-variable values, checking names and bounds."""
-    info = CASES[case]
     params: dict[str, float] = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        if not sep:
+            raise click.BadParameter(f"expected name=value, got {pair!r}", param_hint="--set")
+        try:
+            params[name.strip()] = float(text)
+        except ValueError:
+            raise click.BadParameter(
+                f"{name.strip()}: {text!r} is not a number", param_hint="--set"
+            ) from None
+    try:
+        check_params(case, params)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--set") from None
+    return params
+
+
+def _parse_rig_options(pairs: tuple[str, ...]) -> dict[str, float]:
+    """Parse `--rig-option NAME=VALUE` (fault injection) through the spec's own validation."""
+    from rtho.rths.rigs import FAULT_OPTIONS
+
+    raw: dict[str, float] = {}
     for pair in pairs:
         name, sep, text = pair.partition("=")
         name = name.strip()
         if not sep:
-            raise click.BadParameter(f"expected name=value, got {pair!r}", param_hint="--set")
-        if name not in info.variables:
             raise click.BadParameter(
-                f"unknown variable {name!r} for case {case}; it takes {sorted(info.variables)}",
-                param_hint="--set",
+                f"expected NAME=VALUE, got {pair!r}", param_hint="--rig-option"
+            )
+        if name not in FAULT_OPTIONS:
+            raise click.BadParameter(
+                f"unknown rig option {name!r}; known: {sorted(FAULT_OPTIONS)}",
+                param_hint="--rig-option",
             )
         try:
-            value = float(text)
+            raw[name] = float(text)
         except ValueError:
             raise click.BadParameter(
-                f"{name}: {text!r} is not a number", param_hint="--set"
+                f"{name}: {text!r} is not a number", param_hint="--rig-option"
             ) from None
-        var = info.variables[name]
-        if not math.isfinite(value):
-            raise click.BadParameter(f"{name} must be finite", param_hint="--set")
-        if not var.lower <= value <= var.upper:
-            raise click.BadParameter(
-                f"{name}={value} is outside the case bounds [{var.lower}, {var.upper}] {var.unit}",
-                param_hint="--set",
-            )
-        params[name] = value
-    missing = sorted(set(info.variables) - set(params))
-    if missing:
-        raise click.BadParameter(f"missing values for {missing}", param_hint="--set")
-    return params
+    try:
+        opts = RTHSOptions.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise click.BadParameter(
+            f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}", param_hint="--rig-option"
+        ) from None
+    return {name: getattr(opts, name) for name in raw}
 
 
 def _load_record(record: str) -> Any:
@@ -164,6 +182,15 @@ def _export(channels: Any, path: Path) -> None:
     is_flag=True,
     help="RTHS only: also run the numerical model and report J4-J9 against it.",
 )
+@click.option(
+    "--rig-option",
+    "rig_options",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="RTHS only, fault injection in the simulated rig (repeatable): transport_delay_s "
+    "(extra link delay both ways, s), sensor_dropout_s (the displacement sensor freezes from "
+    "then on, s), gain_error (actuator gain x (1 + e)).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option(
     "--export",
@@ -181,6 +208,7 @@ def simulate(
     compensation: bool,
     paced: bool,
     reference: bool,
+    rig_options: tuple[str, ...],
     as_json: bool,
     export: Path | None,
 ) -> None:
@@ -196,6 +224,9 @@ def simulate(
         raise click.BadParameter("scale must be a finite number > 0", param_hint="--scale")
     if reference and mode != "rths":
         raise click.BadParameter("--reference needs --mode rths", param_hint="--reference")
+    if rig_options and mode != "rths":
+        raise click.BadParameter("--rig-option needs --mode rths", param_hint="--rig-option")
+    faults = _parse_rig_options(rig_options)
     params = _parse_sets(case, sets)
     gm = _load_record(record)
     request = TestRequest(
@@ -207,7 +238,7 @@ def simulate(
         rate_hz=rate_hz,
         seed=seed,
         paced=paced,
-        options={"compensation": compensation, "reference": reference},
+        options={"compensation": compensation, "reference": reference, **faults},
     )
     result = run_test(request)
     summary = _result_json(
@@ -220,6 +251,7 @@ def simulate(
             "scale": scale,
             "rate_hz": rate_hz,
             "seed": seed,
+            **({"rig_options": faults} if faults else {}),
         },
     )
     if export is not None:

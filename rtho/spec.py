@@ -69,6 +69,37 @@ CASES: dict[str, CaseInfo] = {
 }
 
 
+def check_params(case: str, params: dict[str, Any], require_all: bool = True) -> None:
+    """Refuse a design outside the case's bounds: ValueError naming params.<name>.
+
+    `require_all=False` checks only the variables present (a rig prepared for an identification
+    has no design); unknown names are refused either way.
+    """
+    if case not in CASES:
+        raise ValueError(f"case: unknown case {case!r}; known: {sorted(CASES)}")
+    info = CASES[case]
+    unknown = sorted(set(params) - set(info.variables))
+    if unknown:
+        raise ValueError(
+            f"params: unknown variable(s) {unknown} for case {case}; it takes "
+            f"{sorted(info.variables)}"
+        )
+    for name, var in info.variables.items():
+        if name not in params:
+            if require_all:
+                raise ValueError(f"params.{name}: case {case!r} needs a value ({var.unit})")
+            continue
+        try:
+            value = float(params[name])
+        except (TypeError, ValueError):
+            raise ValueError(f"params.{name}: {params[name]!r} is not a number") from None
+        if not (math.isfinite(value) and var.lower <= value <= var.upper):
+            raise ValueError(
+                f"params.{name}={value:g} is outside the case bounds "
+                f"[{var.lower:g}, {var.upper:g}] {var.unit}"
+            )
+
+
 class DesignVariable(BaseModel):
     """One design variable with its search bounds (SI units of the case)."""
 
@@ -158,6 +189,23 @@ class RTHSOptions(BaseModel):
         description="multiplies the plant's relative 1-sigma perturbations (with perturb_plant)",
     )
     paced: bool = False
+    # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS, ours)
+    transport_delay_s: float = Field(
+        default=0.0, ge=0.0, le=0.5, description="extra link delay both ways, s"
+    )
+    sensor_dropout_s: float | None = Field(
+        default=None, ge=0.0, description="the displacement sensor freezes from this time on, s"
+    )
+    gain_error: float = Field(
+        default=0.0, gt=-1.0, lt=1.0, description="actuator gain x (1 + gain_error)"
+    )
+
+    @field_validator("transport_delay_s", "sensor_dropout_s", "gain_error")
+    @classmethod
+    def _finite_fault(cls, value: float | None) -> float | None:
+        if value is not None and not math.isfinite(value):
+            raise ValueError("must be a finite number")
+        return value
 
 
 class StudySpec(BaseModel):

@@ -59,10 +59,18 @@ from rtho.rths.compensation import Compensator, compensate
 from rtho.rths.identification import identify
 from rtho.rths.plants import actuator_exchange, ideal_mr_exchange, table_exchange
 from rtho.rths.rig import Rig, RigSetup
-from rtho.rths.rigs import NumericalRig, SimActuatorMR, SimShakeTable, delay_line, make_rig
+from rtho.rths.rigs import (
+    FAULT_OPTIONS,
+    NumericalRig,
+    SimActuatorMR,
+    SimShakeTable,
+    delay_line,
+    make_rig,
+    sensor_faults,
+)
 from rtho.rths.stability import CODE_REASONS, check_stability, divergence_code
 from rtho.rths.tracking import response_criteria, timing_stats, tracking_criteria
-from rtho.spec import CASES, required_rig_kind
+from rtho.spec import CASES, check_params, required_rig_kind
 from rtho.structures import (
     TWO_STORY_BASE_MASS_KG,
     TWO_STORY_FLOOR_MASSES_KG,
@@ -88,6 +96,10 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "identification_seed": 0,  # ours: the rig is identified once per process, like a lab does
     "reference": False,  # also run the numerical model and report J4-J9
     "control": "clipped-optimal",  # case 2: "clipped-optimal" | "passive-off" | "passive-on"
+    # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS); None: the rig's own
+    "transport_delay_s": None,
+    "sensor_dropout_s": None,
+    "gain_error": 0.0,
 }
 # Online divergence limits (ours): tracking error and numerical drift, per case.
 DIVERGENCE_LIMITS = {"two-story": (0.02, 0.10), "five-story-mr": (0.05, 0.30)}
@@ -288,6 +300,10 @@ def c1_rths_advance(
     qrange: np.ndarray,
     ring: np.ndarray,
     ridx: np.ndarray,
+    mring: np.ndarray,
+    mridx: np.ndarray,
+    fault: np.ndarray,
+    raw: np.ndarray,
     meas: np.ndarray,
     cmdv: np.ndarray,
     uv: np.ndarray,
@@ -308,7 +324,9 @@ def c1_rths_advance(
     for k in range(k0, k1):
         cmdv[0] = cs[4]
         delay_line(ring, ridx, cmdv, uv)
-        table_exchange(x, uv[0], Ad, Bd, Cm, Dm, noise, min(k, rows - 1), qstep, qrange, meas, work)
+        u = uv[0] * fault[0]
+        table_exchange(x, u, Ad, Bd, Cm, Dm, noise, min(k, rows - 1), qstep, qrange, raw, work)
+        sensor_faults(k, raw, fault, mring, mridx, meas)
         code = c1_control(k, meas, ag, xg, vg, Adn, Bdn, npar, coef, lim, cs, out)
         if code != 0:
             cs[5] = code
@@ -474,6 +492,10 @@ def c2_rths_advance(
     qrange: np.ndarray,
     ring: np.ndarray,
     ridx: np.ndarray,
+    mring: np.ndarray,
+    mridx: np.ndarray,
+    fault: np.ndarray,
+    raw: np.ndarray,
     meas: np.ndarray,
     cmdv: np.ndarray,
     uv: np.ndarray,
@@ -496,9 +518,9 @@ def c2_rths_advance(
         cmdv[0] = cs[2]
         cmdv[1] = cs[3]
         delay_line(ring, ridx, cmdv, uv)
-        actuator_exchange(
-            s, uv, p, mrp, nsub, h, noise, min(k, rows - 1), qstep, qrange, meas, work
-        )
+        uv[0] *= fault[0]
+        actuator_exchange(s, uv, p, mrp, nsub, h, noise, min(k, rows - 1), qstep, qrange, raw, work)
+        sensor_faults(k, raw, fault, mring, mridx, meas)
         code = c2_control(k, meas, ag, Adn, Bdn, Cacc, sn, npar, law, coef, lim, cs, out)
         if code != 0:
             cs[6] = code
@@ -639,9 +661,7 @@ def _validate(request: TestRequest) -> None:
         raise ValueError(f"mode: must be 'numerical', 'rths' or 'hardware', got {request.mode!r}")
     if not (isinstance(request.rate_hz, int | np.integer) and 256 <= request.rate_hz <= 8192):
         raise ValueError(f"rate_hz: must be an integer in 256..8192, got {request.rate_hz!r}")
-    for name in CASES[request.case].variables:
-        if name not in request.params or not np.isfinite(float(request.params[name])):
-            raise ValueError(f"params: case {request.case!r} needs a finite {name!r}")
+    check_params(request.case, request.params)
     if not isinstance(request.record, GroundMotion):
         raise ValueError("record: must be a rtho.ground_motions.GroundMotion")
 
@@ -836,6 +856,7 @@ def _run_test(
                 "sensor_noise": bool(opts["sensor_noise"]),
                 "perturb_plant": bool(opts["perturb_plant"]),
                 "perturb_scale": float(opts["perturb_scale"]),
+                **{k: opts[k] for k in FAULT_OPTIONS if opts[k] is not None},
             },
         )
     )
@@ -892,6 +913,10 @@ def _run_test(
                     p.qrange,
                     rig.ring,
                     rig.ring_index,
+                    rig.mring,
+                    rig.mring_index,
+                    rig.fault,
+                    rig.raw,
                     meas,
                     cmdv,
                     uv,
@@ -953,6 +978,10 @@ def _run_test(
                     p.qrange,
                     rig.ring,
                     rig.ring_index,
+                    rig.mring,
+                    rig.mring_index,
+                    rig.fault,
+                    rig.raw,
                     meas,
                     cmdv,
                     uv,

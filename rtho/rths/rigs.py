@@ -13,9 +13,20 @@ Default limits:
   (ours, typical of a large servo-hydraulic actuator with servo-valve flow limits).
 - numerical: nothing physical moves; very loose limits (ours) so only the divergence detector acts.
 
-Config: `sensor_noise` (default True), `perturb_plant` (default False) - both can be overridden per
-test through `RigSetup.options` - and `transport_delay_s` (default 0, ours): an extra pure delay of
-the command link, to emulate a slow controller or network in stability studies.
+Config: `sensor_noise` (default True), `perturb_plant` (default False) and `transport_delay_s`
+(default 0, ours: an extra pure delay of the link, to emulate a slow controller or network), all
+three overridable per test through `RigSetup.options`.
+
+Fault injection (the simulated rigs; per test through `RigSetup.options`, checked by
+`check_faults`, `FAULT_OPTIONS` names them):
+- `transport_delay_s` T: the command reaches the plant round(T·rate) steps late and the sensors
+  come back round(T·rate) steps late (both directions of the link), so the loop sees 2T more;
+- `sensor_dropout_s` t_d: the displacement sensor (table LVDT / actuator LVDT, the tracked
+  channel) freezes at its last reading before t_d for the rest of the test;
+- `gain_error` e: the plant receives (1 + e) × the displacement command (a mis-scaled servo
+  or converter calibration).
+A rig's identification (`rtho.rths.identification`) prepares it without these options: a fault
+is what the test meets, not what the lab identified.
 """
 
 from __future__ import annotations
@@ -53,6 +64,14 @@ RIG_KINDS: dict[str, str] = {
     "numerical": "both cases: the whole structure numerical (ideal transfer system)",
 }
 
+#: fault-injection options of the simulated rigs: name -> (default, what it is)
+FAULT_OPTIONS: dict[str, tuple[float | None, str]] = {
+    "transport_delay_s": (0.0, "extra link delay both ways, s (0 to 0.5)"),
+    "sensor_dropout_s": (None, "the displacement sensor freezes from this time on, s (>= 0)"),
+    "gain_error": (0.0, "actuator gain x (1 + e), e in (-1, 1)"),
+}
+MAX_TRANSPORT_DELAY_S = 0.5  # ours: the stability gate's scan range (stability.TAU_SCAN_S)
+
 SAFE_STOP_SPEED = 0.25  # ours: ramp-down speed as a fraction of the velocity limit
 SAFE_STOP_HOLD_S = 0.25  # ours: hold at rest after the ramp
 
@@ -70,6 +89,53 @@ def delay_line(ring: np.ndarray, ring_index: np.ndarray, cmd: np.ndarray, out: n
         out[j] = ring[p, j]
         ring[p, j] = cmd[j]
     ring_index[0] = (p + 1) % n
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def sensor_faults(
+    k: int,
+    raw: np.ndarray,
+    fault: np.ndarray,
+    mring: np.ndarray,
+    mring_index: np.ndarray,
+    meas: np.ndarray,
+) -> None:
+    """Step k's sensors as the loop receives them: dropout, then the return-link delay.
+
+    fault = [gain, dropout step (inf: none), held reading]; raw[0] is the displacement sensor.
+    """
+    if k >= fault[1]:
+        raw[0] = fault[2]
+    else:
+        fault[2] = raw[0]
+    delay_line(mring, mring_index, raw, meas)
+
+
+def check_faults(
+    options: dict[str, Any], default_delay_s: float = 0.0
+) -> tuple[float, float, float]:
+    """(transport delay s, dropout time s or inf, gain error) from options; ValueError names it."""
+    delay = options.get("transport_delay_s", default_delay_s)
+    drop = options.get("sensor_dropout_s")
+    gain = options.get("gain_error", 0.0)
+    try:
+        delay, gain = float(delay), float(gain)
+        drop = math.inf if drop is None else float(drop)
+    except (TypeError, ValueError):
+        raise ValueError(
+            "transport_delay_s, sensor_dropout_s and gain_error must be numbers, got "
+            f"{options.get('transport_delay_s')!r}, {options.get('sensor_dropout_s')!r}, "
+            f"{options.get('gain_error')!r}"
+        ) from None
+    if not (math.isfinite(delay) and 0.0 <= delay <= MAX_TRANSPORT_DELAY_S):
+        raise ValueError(
+            f"transport_delay_s must be in [0, {MAX_TRANSPORT_DELAY_S:g}] s, got {delay}"
+        )
+    if math.isnan(drop) or drop < 0.0:
+        raise ValueError(f"sensor_dropout_s must be a time >= 0 s, got {drop}")
+    if not (math.isfinite(gain) and -1.0 < gain < 1.0):
+        raise ValueError(f"gain_error must be in (-1, 1), got {gain}")
+    return delay, drop, gain
 
 
 @numba.njit(cache=True, error_model="numpy", _nrt=False)
@@ -125,8 +191,7 @@ class _SimRigBase:
         perturb_plant: bool = False,
         transport_delay_s: float = 0.0,
     ) -> None:
-        if not (math.isfinite(transport_delay_s) and transport_delay_s >= 0.0):
-            raise ValueError(f"transport_delay_s must be >= 0, got {transport_delay_s}")
+        check_faults({"transport_delay_s": transport_delay_s})
         self.limits = limits
         self.sensor_noise = bool(sensor_noise)
         self.perturb_plant = bool(perturb_plant)
@@ -139,6 +204,9 @@ class _SimRigBase:
         self._last_cmd = 0.0
         self.ring = np.zeros((0, 1))
         self.ring_index = np.zeros(1, dtype=np.int64)
+        self.mring = np.zeros((0, 1))
+        self.mring_index = np.zeros(1, dtype=np.int64)
+        self.fault = np.array([1.0, math.inf, 0.0])
         self.closed = False
 
     def _options(self, setup: RigSetup) -> tuple[bool, float]:
@@ -150,7 +218,7 @@ class _SimRigBase:
             raise ValueError(f"perturb_scale must be a finite number > 0, got {scale}")
         return noise, scale if perturb else 0.0
 
-    def _reset(self, setup: RigSetup, n_cmd: int) -> None:
+    def _reset(self, setup: RigSetup, n_cmd: int, n_meas: int = 0) -> None:
         if not (isinstance(setup.rate_hz, int | np.integer) and setup.rate_hz > 0):
             raise ValueError(f"setup.rate_hz must be a positive integer, got {setup.rate_hz!r}")
         if setup.n_steps < 0:
@@ -161,9 +229,17 @@ class _SimRigBase:
         self.max_abs_rate = 0.0
         self.limit_violations = 0
         self._last_cmd = 0.0
-        nd = round(self.transport_delay_s * setup.rate_hz)
+        from rtho.spec import check_params
+
+        check_params(setup.case, setup.params, require_all=False)
+        delay, drop, gain = check_faults(setup.options, self.transport_delay_s)
+        nd = round(delay * setup.rate_hz)
         self.ring = np.zeros((nd, n_cmd))
         self.ring_index = np.zeros(1, dtype=np.int64)
+        self.mring = np.zeros((nd if n_meas else 0, max(n_meas, 1)))
+        self.mring_index = np.zeros(1, dtype=np.int64)
+        drop_step = math.ceil(drop * setup.rate_hz - 1e-9) if math.isfinite(drop) else math.inf
+        self.fault = np.array([1.0 + gain, float(drop_step), 0.0])
         self.closed = False
 
     def _guard(self, command: np.ndarray) -> np.ndarray:
@@ -238,7 +314,7 @@ class SimShakeTable(_SimRigBase):
 
     def prepare(self, setup: RigSetup) -> None:
         """Build the (optionally perturbed) plant and sensor noise for this test's seed."""
-        self._reset(setup, 1)
+        self._reset(setup, 1, len(TABLE_MEAS_NAMES))
         noise, perturb = self._options(setup)
         self.plant = TablePlant.build(
             int(setup.rate_hz),
@@ -249,6 +325,7 @@ class SimShakeTable(_SimRigBase):
             perturb=perturb,
         )
         self.meas = np.zeros(len(TABLE_MEAS_NAMES))
+        self.raw = np.zeros(len(TABLE_MEAS_NAMES))
         self._u = np.zeros(1)
         self.work = np.zeros(self.plant.x.shape[0])
 
@@ -262,7 +339,7 @@ class SimShakeTable(_SimRigBase):
         delay_line(self.ring, self.ring_index, cmd, self._u)
         table_exchange(
             p.x,
-            self._u[0],
+            self._u[0] * self.fault[0],
             p.Ad,
             p.Bd,
             p.Cm,
@@ -271,8 +348,11 @@ class SimShakeTable(_SimRigBase):
             self._row(),
             p.qstep,
             p.qrange,
-            self.meas,
+            self.raw,
             self.work,
+        )
+        sensor_faults(
+            self.step_index, self.raw, self.fault, self.mring, self.mring_index, self.meas
         )
         self.step_index += 1
         return self.meas.copy()
@@ -291,7 +371,7 @@ class SimActuatorMR(_SimRigBase):
 
     def prepare(self, setup: RigSetup) -> None:
         """Build the (optionally perturbed) plant and sensor noise for this test's seed."""
-        self._reset(setup, 2)
+        self._reset(setup, 2, len(ACT_MEAS_NAMES))
         noise, perturb = self._options(setup)
         self.plant = ActuatorPlant.build(
             int(setup.rate_hz),
@@ -303,6 +383,7 @@ class SimActuatorMR(_SimRigBase):
             tau_s=self.tau_s,
         )
         self.meas = np.zeros(3)
+        self.raw = np.zeros(3)
         self._u = np.zeros(2)
         self.work = np.zeros((6, 6))
 
@@ -319,6 +400,7 @@ class SimActuatorMR(_SimRigBase):
         cmd = self._guard(command)
         p = self.plant
         delay_line(self.ring, self.ring_index, cmd, self._u)
+        self._u[0] *= self.fault[0]
         actuator_exchange(
             p.s,
             self._u,
@@ -330,8 +412,11 @@ class SimActuatorMR(_SimRigBase):
             self._row(),
             p.qstep,
             p.qrange,
-            self.meas,
+            self.raw,
             self.work,
+        )
+        sensor_faults(
+            self.step_index, self.raw, self.fault, self.mring, self.mring_index, self.meas
         )
         self.step_index += 1
         return self.meas.copy()

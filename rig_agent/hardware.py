@@ -71,6 +71,7 @@ from typing import Any
 import numpy as np
 
 from rtho.rths.rig import ActuatorLimits, RigSetup
+from rtho.spec import check_params
 
 MAGIC = b"RTHO"
 VERSION = 1
@@ -354,6 +355,7 @@ class UdpRig:
         """Handshake: send PREPARE (rate, n_steps, counts, seed, limits) and wait for the ACK."""
         if setup.rate_hz <= 0 or setup.n_steps <= 0:
             raise ValueError("setup.rate_hz and setup.n_steps must be > 0")
+        check_params(setup.case, setup.params, require_all=False)
         self._rate_hz = int(setup.rate_hz)
         self._n_steps = int(setup.n_steps)
         period = 1.0 / self._rate_hz

@@ -68,8 +68,20 @@ from rtho.rths.rigs import (
     make_rig,
     sensor_faults,
 )
-from rtho.rths.stability import CODE_REASONS, check_stability, divergence_code
-from rtho.rths.tracking import response_criteria, timing_stats, tracking_criteria
+from rtho.rths.stability import (
+    CODE_REASONS,
+    PRETEST_FRACTION,
+    Pretest,
+    check_stability,
+    divergence_code,
+    pretest_record,
+)
+from rtho.rths.tracking import (
+    fitted_delay_ms,
+    response_criteria,
+    timing_stats,
+    tracking_criteria,
+)
 from rtho.spec import CASES, check_params, required_rig_kind
 from rtho.structures import (
     TWO_STORY_BASE_MASS_KG,
@@ -831,6 +843,16 @@ def _run_test(
         decision = check_stability(
             case, request.params, identification, rate, compensation=bool(opts["compensation"])
         )
+        if opts["gate"] and decision.ok:
+            pre = _pretest(request, rig, identification)
+            decision = check_stability(
+                case,
+                request.params,
+                identification,
+                rate,
+                compensation=bool(opts["compensation"]),
+                pretest=pre,
+            )
         gate = decision.to_dict()
         gate["enforced"] = bool(opts["gate"])
         if opts["gate"] and not decision.ok:
@@ -1084,6 +1106,37 @@ def _run_test(
     return TestResult(status, reason, ch, metrics, tracking, timing, events, gate)
 
 
+def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> Pretest:
+    """Run the candidate's pre-test on the same rig with the same options (gate off).
+
+    PRETEST_S of the record around its peak at PRETEST_FRACTION of the scale
+    (`stability.pretest_record`): the gate then sees the loop it guards, the candidate's control,
+    the current path and any link delay included.
+    """
+    pre = run_test(
+        replace(
+            request,
+            record=pretest_record(request.record),
+            scale=PRETEST_FRACTION * float(request.scale),
+            identification=identification,
+            options={**(request.options or {}), "gate": False, "reference": False},
+        ),
+        rig=rig,
+    )
+    verdict = _pretest_verdict(pre)
+    ch = pre.channels
+    delay = (
+        fitted_delay_ms(ch["target_disp"], ch["measured_disp"], ch.dt) if ch.n_samples else math.nan
+    )
+    return Pretest(
+        pre.status,
+        pre.reason,
+        delay,
+        bool(verdict["valid"]),
+        tuple(verdict["failed"]),
+    )
+
+
 def _order(rig: Rig, expected: tuple[str, ...]) -> list[int]:
     names = tuple(rig.measurement_names)
     missing = [n for n in expected if n not in names]
@@ -1108,3 +1161,14 @@ def _reference_criteria(
         (ch[floors[0]][:n], ch[floors[1]][:n]), (ref[floors[0]][:n], ref[floors[1]][:n])
     )
     return {"J4_pct": crit["J4_pct"], "J5_pct": crit["J5_pct"], **resp}
+
+
+def _pretest_verdict(result: TestResult) -> dict[str, Any]:
+    """TEMPORARY until rtho.validity lands: J1/J2 only."""
+    failed = []
+    j1, j2 = result.tracking.get("J1_ms", math.nan), result.tracking.get("J2_pct", math.nan)
+    if not abs(j1) <= 10.0:
+        failed.append({"check": "J1_ms", "value": j1, "limit": 10.0})
+    if not j2 <= 10.0:
+        failed.append({"check": "J2_pct", "value": j2, "limit": 10.0})
+    return {"valid": not failed and result.status == "completed", "failed": failed}

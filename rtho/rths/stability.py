@@ -35,7 +35,9 @@ from typing import Any
 
 import numba
 import numpy as np
+import scipy.signal
 
+from rtho.ground_motions import GroundMotion
 from rtho.mr_damper import I_MAX_A, simulate_sine
 from rtho.structures import (
     TWO_STORY_BASE_MASS_KG,
@@ -45,6 +47,8 @@ from rtho.structures import (
 )
 
 MARGIN_FACTOR = 2.0  # ours: critical delay must be >= 2 × the expected delay
+PRETEST_S = 4.0  # ours: length of the pre-test excerpt of the record (s)
+PRETEST_FRACTION = 0.25  # ours: the pre-test's amplitude as a fraction of the test's scale
 PADE_ORDER = 6  # ours
 TAU_SCAN_S = np.geomspace(1e-5, 0.5, 120)  # ours: scan range for the critical delay
 
@@ -433,10 +437,47 @@ def case2_critical_delay() -> tuple[float, dict[str, tuple[float, float]]]:
     return worst, eq
 
 
+@dataclass(frozen=True)
+class Pretest:
+    """What the pre-test of a candidate observed (`rtho.rths.loop` runs it; `pretest_record`).
+
+    status/reason as the loop reports them; delay_ms: the loop delay measured on the tracking
+    channels (`tracking.fitted_delay_ms`: actuator residual, both link directions; J1's
+    correlation peak is flat on a short, slow excerpt); valid/failed: the
+    validity verdict of its channels (`rtho.validity`).
+    """
+
+    status: str
+    reason: str
+    delay_ms: float
+    valid: bool
+    failed: tuple[dict[str, Any], ...] = ()
+
+
+def pretest_record(record: GroundMotion) -> GroundMotion:
+    """The pre-test excitation: PRETEST_S of the record around its peak, Tukey-tapered (ours).
+
+    The strongest part of the record drives the loop hardest, so a short excerpt of it shows the
+    loop's delay and tracking; the taper (half the window) starts and ends it at rest. The loop
+    scales it by PRETEST_FRACTION of the test's scale.
+    """
+    n = max(8, round(PRETEST_S / record.dt))
+    acc = np.asarray(record.acc, dtype=np.float64)
+    if acc.size <= n:
+        i0 = 0
+    else:
+        i0 = int(min(max(int(np.argmax(np.abs(acc))) - n // 2, 0), acc.size - n))
+    part = acc[i0 : i0 + n] * scipy.signal.windows.tukey(min(n, acc.size - i0), 0.5)
+    return GroundMotion(f"{record.name}-pretest", record.dt, part, record.source)
+
+
 def expected_delay_s(
-    identification: dict[str, Any] | None, rate_hz: int, compensation: bool
+    identification: dict[str, Any] | None,
+    rate_hz: int,
+    compensation: bool,
+    measured_delay_s: float | None = None,
 ) -> tuple[float, str]:
-    """Residual actuator delay (s) from the identification plus one loop step."""
+    """Residual loop delay (s): identified, or measured by the pre-test if larger; + one step."""
     step = 1.0 / rate_hz
     if identification is None:
         return math.inf, "no identification"
@@ -447,6 +488,9 @@ def expected_delay_s(
     else:
         tau = float(fit.get("delay_max_ms", math.inf)) * 1e-3
         what = "identified uncompensated plant delay"
+    if measured_delay_s is not None and math.isfinite(tau) and abs(measured_delay_s) > tau:
+        tau = abs(measured_delay_s)
+        what = "loop delay measured by the pre-test"
     return tau + step, what
 
 
@@ -457,9 +501,19 @@ def check_stability(
     rate_hz: int,
     compensation: bool = True,
     margin_factor: float = MARGIN_FACTOR,
+    pretest: Pretest | None = None,
 ) -> GateDecision:
-    """Predict whether the RTHS loop of this candidate is stable with margin."""
-    tau_exp, what = expected_delay_s(identification, rate_hz, compensation)
+    """Predict whether the RTHS test of this candidate stays bounded and valid, with margin.
+
+    Case 1: the critical-delay model against the expected delay (identified, or the pre-test's
+    measured J1 when larger), then the pre-test's verdict. Case 2: the pre-test's verdict alone
+    (empirical gate; the linearised-damper model's τ_cr is reported, not enforced: it ignores the
+    candidate's RILD / clipped-optimal control and refused loops that stay bounded, README).
+    """
+    measured = None if pretest is None else pretest.delay_ms * 1e-3
+    if measured is not None and not math.isfinite(measured):
+        measured = None
+    tau_exp, what = expected_delay_s(identification, rate_hz, compensation, measured)
     if case == "two-story":
         if "cb" not in params:
             return GateDecision(False, "params: case 'two-story' needs 'cb' (N·s/m)", 0.0, {})
@@ -467,20 +521,32 @@ def check_stability(
         tau_cr = case1_critical_delay(cb)
         design = f"c_b = {cb:g} N·s/m"
         advice = "raise c_b, turn compensation on or re-identify the table"
+        enforced = True
     elif case == "five-story-mr":
         tau_cr, _ = case2_critical_delay()
         design = f"eta = {params.get('eta')}, omega_f = {params.get('omega_f')}"
         advice = "turn compensation on or re-identify the actuator"
+        enforced = False
     else:
         return GateDecision(False, f"case: unknown case {case!r}", 0.0, {})
     margin = tau_cr / tau_exp if tau_exp > 0 else math.inf
-    details = {
+    details: dict[str, Any] = {
         "critical_delay_ms": tau_cr * 1e3 if math.isfinite(tau_cr) else None,
         "expected_delay_ms": tau_exp * 1e3 if math.isfinite(tau_exp) else None,
         "margin_factor": margin_factor,
         "compensation": compensation,
         "delay_source": what,
+        "model_enforced": enforced,
     }
+    if pretest is not None:
+        details["pretest"] = {
+            "status": pretest.status,
+            "delay_ms": pretest.delay_ms if math.isfinite(pretest.delay_ms) else None,
+            "valid": pretest.valid,
+            "failed": list(pretest.failed),
+            "duration_s": PRETEST_S,
+            "amplitude_fraction": PRETEST_FRACTION,
+        }
     if not math.isfinite(tau_exp):
         return GateDecision(
             False,
@@ -489,16 +555,38 @@ def check_stability(
             0.0,
             details,
         )
-    if tau_cr >= margin_factor * tau_exp:
+    model_ok = tau_cr >= margin_factor * tau_exp
+    if enforced and not model_ok:
         reason = (
-            f"stable with margin: critical delay "
-            f"{'> 500' if not math.isfinite(tau_cr) else f'{tau_cr * 1e3:.2f}'} ms "
+            f"refused: with {design} the hybrid loop goes unstable at an interface delay of "
+            f"{tau_cr * 1e3:.2f} ms, but {tau_exp * 1e3:.2f} ms is expected ({what} plus one "
+            f"loop step) and {margin_factor:g} x that is required; {advice}"
+        )
+        return GateDecision(False, reason, float(margin), details)
+    if pretest is not None and (pretest.status != "completed" or not pretest.valid):
+        why = pretest.reason if pretest.status != "completed" else _failed_text(pretest.failed)
+        reason = (
+            f"refused: the {PRETEST_S:g}-s pre-test at {PRETEST_FRACTION:.0%} amplitude of "
+            f"{design} was {pretest.status}: {why}"
+        )
+        return GateDecision(False, reason, float(min(margin, 1e9)), details)
+    tau_txt = "> 500" if not math.isfinite(tau_cr) else f"{tau_cr * 1e3:.2f}"
+    if enforced:
+        reason = (
+            f"stable with margin: critical delay {tau_txt} ms "
             f">= {margin_factor:g} x expected {tau_exp * 1e3:.2f} ms ({design})"
         )
-        return GateDecision(True, reason, float(min(margin, 1e9)), details)
-    reason = (
-        f"refused: with {design} the hybrid loop goes unstable at an interface delay of "
-        f"{tau_cr * 1e3:.2f} ms, but {tau_exp * 1e3:.2f} ms is expected ({what} plus one "
-        f"loop step) and {margin_factor:g} x that is required; {advice}"
-    )
-    return GateDecision(False, reason, float(margin), details)
+    else:
+        reason = f"admitted ({design}): linear model's critical delay {tau_txt} ms (not enforced)"
+    if pretest is not None:
+        reason += f"; pre-test valid, loop delay {pretest.delay_ms:.2f} ms"
+    return GateDecision(True, reason, float(min(margin, 1e9)), details)
+
+
+def _failed_text(failed: tuple[dict[str, Any], ...]) -> str:
+    parts = []
+    for f in failed:
+        name = f.get("check", "?")
+        value, limit = f.get("value"), f.get("limit")
+        parts.append(f"{name} {value:.4g} > {limit:.4g}" if value is not None else str(name))
+    return "failed " + ", ".join(parts) if parts else "invalid"

@@ -74,6 +74,27 @@ def tracking_delay_ms(
     return (lag if signed else max(lag, 0.0)) * dt * 1e3
 
 
+def fitted_delay_ms(target: np.ndarray, measured: np.ndarray, dt: float) -> float:
+    """Delay (ms) from the least-squares fit measured ≈ a·x_t + b·ẋ_t: -b/a (ours).
+
+    For x = g·sin(ω(t - τ)) this is tan(ωτ)/ω >= τ (exact as ωτ → 0, conservative above). Unlike
+    J1's correlation peak it stays sharp on a few seconds of slow motion (a 0.4-Hz isolation
+    response over a 4-s pre-test), where the correlation over 0-49 lags is flat. NaN when the
+    target does not move.
+    """
+    xt = np.asarray(target, dtype=np.float64)
+    xm = np.asarray(measured, dtype=np.float64)
+    n = min(xt.size, xm.size)
+    if n < 3 or not (np.all(np.isfinite(xt[:n])) and np.all(np.isfinite(xm[:n]))):
+        return math.nan
+    v = np.gradient(xt[:n], dt)
+    basis = np.column_stack([xt[:n], v])
+    if not np.any(basis):
+        return math.nan
+    (a, b), *_ = np.linalg.lstsq(basis, xm[:n], rcond=None)
+    return float(-b / a * 1e3) if a > 0.0 else math.inf
+
+
 def tracking_criteria(
     target: np.ndarray, measured: np.ndarray, dt: float, reference: np.ndarray | None = None
 ) -> dict[str, float]:

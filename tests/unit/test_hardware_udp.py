@@ -304,6 +304,13 @@ def test_udp_rig_against_sim_target_passes_the_rig_contract(kind: str) -> None:
         {"sensor_noise": False, "perturb_plant": False},
         # the perturbation and its scale cross the link in one PREPARE slot
         {"sensor_noise": False, "perturb_plant": True, "perturb_scale": 0.5},
+        # fault injection crosses in PREPARE slots 10-12
+        {
+            "sensor_noise": False,
+            "transport_delay_s": 0.01,
+            "sensor_dropout_s": 0.1,
+            "gain_error": -0.2,
+        },
     ],
 )
 def test_sim_target_matches_the_in_process_plant(options: dict) -> None:

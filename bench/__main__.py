@@ -35,6 +35,7 @@ BENCHES: dict[str, tuple[list[str], list[str], float]] = {
     "overhead": ([], ["--quick"], 0.24),
     "campaign": ([], ["--quick"], 0.40),
     "memory": ([], ["--quick"], 0.09),
+    "gate_table": ([], ["--quick"], 0.05),
     # quick forms: 4 RTHS tests per design for the mean objective (its own cached reference)
     "tests_until_stop": (
         ["--quick", "--repeats", "4"],

@@ -178,6 +178,12 @@ def _export(channels: Any, path: Path) -> None:
     help="Run against the wall clock (as on hardware) or as fast as possible.",
 )
 @click.option(
+    "--gate/--no-gate",
+    default=True,
+    show_default=True,
+    help="RTHS only: the pre-test stability gate (a refused test does not run).",
+)
+@click.option(
     "--reference",
     is_flag=True,
     help="RTHS only: also run the numerical model and report J4-J9 against it.",
@@ -207,6 +213,7 @@ def simulate(
     seed: int,
     compensation: bool,
     paced: bool,
+    gate: bool,
     reference: bool,
     rig_options: tuple[str, ...],
     as_json: bool,
@@ -216,9 +223,13 @@ def simulate(
 
     Prints peak absolute acceleration (m/s²), peak isolation drift (m) and per-floor peaks; in
     RTHS mode also the tracking criteria (J1 delay in ms, J2/J3 in %; with --reference J4-J9 in %
-    against the numerical model) and loop timing.
+    against the numerical model) and loop timing; always the validity verdict (`valid`, and each
+    failed check with its value and limit, `rtho.validity`). Exits 2 unless the test completed
+    and is valid.
     """
-    from rtho.rths.loop import TestRequest, run_test
+    from rtho.rths.loop import TestRequest, assess_result, run_test
+    from rtho.rths.rigs import make_rig
+    from rtho.spec import required_rig_kind
 
     if not (math.isfinite(scale) and scale > 0):
         raise click.BadParameter("scale must be a finite number > 0", param_hint="--scale")
@@ -238,9 +249,11 @@ def simulate(
         rate_hz=rate_hz,
         seed=seed,
         paced=paced,
-        options={"compensation": compensation, "reference": reference, **faults},
+        options={"compensation": compensation, "reference": reference, "gate": gate, **faults},
     )
-    result = run_test(request)
+    rig = make_rig(required_rig_kind(case, mode))
+    result = run_test(request, rig=rig)
+    verdict = assess_result(result, case, rig)
     summary = _result_json(
         result,
         {
@@ -254,6 +267,8 @@ def simulate(
             **({"rig_options": faults} if faults else {}),
         },
     )
+    summary["valid"] = verdict.valid
+    summary["failed"] = [c.model_dump() for c in verdict.failed]
     if export is not None:
         _export(result.channels, export)
         summary["export"] = str(export)
@@ -261,11 +276,15 @@ def simulate(
         click.echo(json.dumps(summary, indent=2))
     else:
         click.echo(f"{case} {mode} {params} under {record} x{scale}: {result.status}")
-        click.echo(f"  peak absolute acceleration {summary['peak_abs_acc']:.4f} m/s^2")
-        click.echo(f"  peak isolation drift       {summary['peak_drift'] * 100:.3f} cm")
+        if result.metrics:
+            click.echo(f"  peak absolute acceleration {summary['peak_abs_acc']:.4f} m/s^2")
+            click.echo(f"  peak isolation drift       {summary['peak_drift'] * 100:.3f} cm")
+        else:
+            click.echo(f"  {result.reason}")
         if mode != "numerical" and result.tracking:
             click.echo(f"  tracking: {json.dumps(result.tracking)}")
-    if result.status != "completed":
+        click.echo(f"  valid: {'yes' if verdict.valid else 'no, ' + verdict.reason}")
+    if result.status != "completed" or not verdict.valid:
         sys.exit(2)
 
 

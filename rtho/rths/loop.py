@@ -1111,8 +1111,13 @@ def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> 
 
     PRETEST_S of the record around its peak at PRETEST_FRACTION of the scale
     (`stability.pretest_record`): the gate then sees the loop it guards, the candidate's control,
-    the current path and any link delay included.
+    the current path and any link delay included. Its verdict is `rtho.validity`'s with one
+    substitution: the delay check uses the delay fitted on the tracking channels
+    (`tracking.fitted_delay_ms`), because J1's correlation peak is flat on a short excerpt of slow
+    motion (case 2 nominal: J1 23 ms on the excerpt, 0.3 ms on the whole record, fitted 0.3 ms).
     """
+    from rtho.validity import Check
+
     pre = run_test(
         replace(
             request,
@@ -1123,18 +1128,58 @@ def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> 
         ),
         rig=rig,
     )
-    verdict = _pretest_verdict(pre)
+    acceptance = _acceptance(request)
+    verdict = assess_result(pre, request.case, rig, acceptance)
+    failed = [c for c in verdict.failed if c.check != "J1"]
     ch = pre.channels
-    delay = (
-        fitted_delay_ms(ch["target_disp"], ch["measured_disp"], ch.dt) if ch.n_samples else math.nan
-    )
+    delay = math.nan
+    if ch.n_samples:
+        delay = fitted_delay_ms(ch["target_disp"], ch["measured_disp"], ch.dt)
+    if not abs(delay) <= acceptance.j1_max_ms:
+        failed.append(
+            Check(
+                check="J1",
+                value=delay if math.isfinite(delay) else None,
+                limit=acceptance.j1_max_ms,
+                unit="ms",
+                message=f"J1: loop delay {delay:.3g} ms (fitted on the tracking channels) over "
+                f"its limit {acceptance.j1_max_ms:g} ms",
+            )
+        )
     return Pretest(
         pre.status,
         pre.reason,
         delay,
-        bool(verdict["valid"]),
-        tuple(verdict["failed"]),
+        not failed,
+        tuple(c.model_dump() for c in failed),
     )
+
+
+def _acceptance(request: TestRequest) -> Any:
+    """The study's acceptance limits (options["acceptance"], a spec `acceptance` dict) or the
+    literature defaults of `rtho.validity.Acceptance`."""
+    from rtho.validity import Acceptance
+
+    return Acceptance.model_validate((request.options or {}).get("acceptance") or {})
+
+
+def assess_result(result: TestResult, case: str, rig: Rig, acceptance: Any = None) -> Any:
+    """`rtho.validity.assess_test` of a test this process ran on `rig` (a Verdict)."""
+    from rtho.validity import Expectation, assess_test
+
+    steps = int(result.timing.get("steps", result.channels.n_samples))
+    expected = Expectation(
+        case=case,
+        rig_kind=rig.kind,
+        mode="numerical" if rig.kind == "numerical" else "rths",
+        rate_hz=round(1.0 / result.channels.dt),
+        n_samples=result.channels.n_samples if result.status != "completed" else steps,
+        status=result.status,
+        reason=result.reason,
+        safety_events=result.safety_events,
+        limits=rig.limits,
+    )
+    return assess_test(result.channels, expected=expected, acceptance=acceptance)
 
 
 def _order(rig: Rig, expected: tuple[str, ...]) -> list[int]:
@@ -1161,14 +1206,3 @@ def _reference_criteria(
         (ch[floors[0]][:n], ch[floors[1]][:n]), (ref[floors[0]][:n], ref[floors[1]][:n])
     )
     return {"J4_pct": crit["J4_pct"], "J5_pct": crit["J5_pct"], **resp}
-
-
-def _pretest_verdict(result: TestResult) -> dict[str, Any]:
-    """TEMPORARY until rtho.validity lands: J1/J2 only."""
-    failed = []
-    j1, j2 = result.tracking.get("J1_ms", math.nan), result.tracking.get("J2_pct", math.nan)
-    if not abs(j1) <= 10.0:
-        failed.append({"check": "J1_ms", "value": j1, "limit": 10.0})
-    if not j2 <= 10.0:
-        failed.append({"check": "J2_pct", "value": j2, "limit": 10.0})
-    return {"valid": not failed and result.status == "completed", "failed": failed}

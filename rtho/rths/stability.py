@@ -47,7 +47,7 @@ from rtho.structures import (
 )
 
 MARGIN_FACTOR = 2.0  # ours: critical delay must be >= 2 × the expected delay
-PRETEST_S = 4.0  # ours: length of the pre-test excerpt of the record (s)
+PRETEST_S = 8.0  # ours: pre-test excerpt (s): about 3 cycles of the 0.4-Hz case-2 isolation mode
 PRETEST_FRACTION = 0.25  # ours: the pre-test's amplitude as a fraction of the test's scale
 PADE_ORDER = 6  # ours
 TAU_SCAN_S = np.geomspace(1e-5, 0.5, 120)  # ours: scan range for the critical delay
@@ -514,6 +514,7 @@ def check_stability(
     if measured is not None and not math.isfinite(measured):
         measured = None
     tau_exp, what = expected_delay_s(identification, rate_hz, compensation, measured)
+    tau_ident, _ = expected_delay_s(identification, rate_hz, compensation)
     if case == "two-story":
         if "cb" not in params:
             return GateDecision(False, "params: case 'two-story' needs 'cb' (N·s/m)", 0.0, {})
@@ -533,6 +534,7 @@ def check_stability(
     details: dict[str, Any] = {
         "critical_delay_ms": tau_cr * 1e3 if math.isfinite(tau_cr) else None,
         "expected_delay_ms": tau_exp * 1e3 if math.isfinite(tau_exp) else None,
+        "identified_delay_ms": tau_ident * 1e3 if math.isfinite(tau_ident) else None,
         "margin_factor": margin_factor,
         "compensation": compensation,
         "delay_source": what,

@@ -32,7 +32,14 @@ def compensated(record: GroundMotion):
 @pytest.fixture(scope="module")
 def uncompensated(record: GroundMotion):
     return run_test(
-        TestRequest("two-story", "rths", {"cb": 61.4}, record, 0.1, options={"compensation": False})
+        TestRequest(
+            "two-story",
+            "rths",
+            {"cb": 61.4},
+            record,
+            0.1,
+            options={"compensation": False, "gate": False},  # its tracking, whatever the gate says
+        )
     )
 
 
@@ -129,11 +136,12 @@ def test_seed_changes_noise_but_not_physics(record: GroundMotion) -> None:
 
 
 class _ProxyRig:
-    """A rig the loop cannot recognise as simulated: forces the per-step Rig.exchange path."""
+    """A rig the loop cannot recognise as simulated: forces the per-step Rig.exchange path
+    (the hardware adapter's path, hence the hardware kind the validity verdict knows)."""
 
     def __init__(self, inner) -> None:
         self.inner = inner
-        self.kind = "proxy-shake-table"
+        self.kind = "shake-table"
         self.limits = inner.limits
         self.command_names = inner.command_names
         self.measurement_names = inner.measurement_names

@@ -46,7 +46,7 @@ def record() -> GroundMotion:
 
 def test_gate_refuses_a_candidate_that_diverges(slow_link, record) -> None:
     rig, ident = slow_link
-    params = {"cb": 1.0}  # below the seed's lower bound
+    params = {"cb": 4.55}  # the seed's lower bound: 2 % first-mode damping
     decision = check_stability("two-story", params, ident, 1024, compensation=False)
     assert not decision.ok
     assert "unstable" in decision.reason and "c_b" in decision.reason
@@ -100,19 +100,35 @@ def test_gate_without_identification_refuses() -> None:
     assert not decision.ok and "identification" in decision.reason
 
 
-def test_case2_gate_tracks_the_link_delay() -> None:
-    """The 250-kN actuator's ≈ 9 ms lag is within margin; a 20-ms slower link is refused."""
+def test_case2_gate_tracks_the_link_delay(record) -> None:
+    """Case 2's gate is empirical: a 20-ms slower link (both ways) is refused by the pre-test.
+
+    The linearised-damper model alone is reported, not enforced: it admits the 250-kN
+    actuator's ≈ 9 ms lag and cannot see the candidate's control or a link delay at all.
+    """
     params = {"eta": 0.272, "omega_f": 4.2327}
     ident = identify(make_rig("sim-actuator-mr"), 1024, 30.0, seed=0)
     on = check_stability("five-story-mr", params, ident, 1024, compensation=True)
     off = check_stability("five-story-mr", params, ident, 1024, compensation=False)
-    assert on.ok and off.ok
+    assert on.ok and off.ok and not on.details["model_enforced"]
     assert 7.0 < off.details["expected_delay_ms"] < 12.0  # physics ref §5.2: ≈ 8.9 ms
     assert on.margin > 5.0 * off.margin  # compensation removes most of the lag
-    slow = identify(make_rig("sim-actuator-mr", transport_delay_s=0.020), 1024, 30.0, seed=0)
-    refused = check_stability("five-story-mr", params, slow, 1024, compensation=False)
-    assert not refused.ok
-    assert refused.details["critical_delay_ms"] < 2 * refused.details["expected_delay_ms"]
+    rig = make_rig("sim-actuator-mr")
+    fine = run_test(TestRequest("five-story-mr", "rths", params, record, 0.2), rig=rig)
+    assert fine.status == "completed" and fine.gate["details"]["pretest"]["valid"]
+    assert abs(fine.gate["details"]["pretest"]["delay_ms"]) < 2.0
+    slow = run_test(
+        TestRequest(
+            "five-story-mr", "rths", params, record, 0.2, options={"transport_delay_s": 0.02}
+        ),
+        rig=rig,
+    )
+    assert slow.status == "refused" and "pre-test" in slow.reason
+    pre = slow.gate["details"]["pretest"]
+    assert pre["delay_ms"] == pytest.approx(
+        40.0 + abs(fine.gate["details"]["pretest"]["delay_ms"]), abs=2.0
+    )
+    assert "J1" in {c["check"] for c in pre["failed"]}
 
 
 def test_fast_critical_delay_matches_the_reference_sweep() -> None:

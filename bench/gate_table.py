@@ -1,0 +1,157 @@
+"""The stability gate against the loop it guards: predicted admit / refuse vs observed.
+
+Run `python -m bench.gate_table [--quick]` from the repository root. For every case, over a grid
+of designs (the case bounds' corners, the seed optimum and points between) × injected transport
+delays 0-60 ms (`transport_delay_s`, both link directions) × compensation on / off × records,
+it runs each simulated RTHS test twice on the default rig:
+
+- gated (the default `gate: true`): the gate's prediction, admit or refuse
+  (`rtho.rths.stability.check_stability` with the candidate's pre-test);
+- ungated (`gate: false`), the whole record: observed good when the test completed and
+  `rtho.validity` finds it valid with the default `Acceptance`; bad when it diverged (aborted)
+  or failed a check.
+
+A false admit is an admitted test observed bad; a false refusal a refused test observed good
+(as a share of the tests observed good). Also reported: the model-only gate as it was before the
+pre-test (critical delay >= 2 x the identified delay; the case-2 linearised-damper model), which
+cannot see a link delay that the identification did not.
+
+Writes `bench/results/gate_table.json` and prints markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+from collections import Counter
+from typing import Any
+
+from bench.common import Row, report
+from rtho.catalog import load_record
+from rtho.rths.loop import TestRequest, assess_result, run_test
+from rtho.rths.rigs import make_rig
+from rtho.spec import CASES, required_rig_kind
+
+RATE_HZ = 1024
+DELAYS_S = (0.0, 0.002, 0.005, 0.01, 0.02, 0.03, 0.045, 0.06)
+DESIGNS: dict[str, list[dict[str, float]]] = {
+    "two-story": [{"cb": cb} for cb in (4.55, 15.0, 40.0, 61.4, 120.0, 201.73)],
+    "five-story-mr": [
+        {"eta": 0.02, "omega_f": 0.5},
+        {"eta": 0.02, "omega_f": 15.0},
+        {"eta": 0.272, "omega_f": 4.2327},  # the seed's optimum
+        {"eta": 0.5, "omega_f": 8.0},
+        {"eta": 1.0, "omega_f": 0.5},
+        {"eta": 1.0, "omega_f": 15.0},
+    ],
+}
+RECORDS = ("LA02-standin", "FF01a_RSN953_NORTHR_MUL009")
+
+
+def one_point(task: tuple[str, dict[str, float], float, bool, str, float]) -> dict[str, Any]:
+    """Gate prediction and observed outcome of one design at one injected delay."""
+    case, params, delay_s, compensation, record_id, scale = task
+    record = load_record(record_id)
+    options = {"transport_delay_s": delay_s, "compensation": compensation}
+    base = TestRequest(case, "rths", params, record, scale, rate_hz=RATE_HZ, options=options)
+    gated = run_test(base)
+    rig = make_rig(required_rig_kind(case, "rths"))
+    observed = run_test(
+        TestRequest(
+            case, "rths", params, record, scale, rate_hz=RATE_HZ, options={**options, "gate": False}
+        ),
+        rig=rig,
+    )
+    verdict = assess_result(observed, case, rig)
+    details = gated.gate.get("details", {})
+    crit, ident = details.get("critical_delay_ms"), details.get("identified_delay_ms")
+    pre = details.get("pretest") or {}
+    return {
+        "case": case,
+        "params": params,
+        "transport_delay_ms": 1e3 * delay_s,
+        "compensation": compensation,
+        "record": record_id,
+        "admitted": gated.status != "refused",
+        "gate_reason": gated.reason if gated.status == "refused" else gated.gate.get("reason"),
+        "pretest_delay_ms": pre.get("delay_ms"),
+        "critical_delay_ms": crit,
+        "status": observed.status,
+        "valid": verdict.valid and observed.status == "completed",
+        "failed": sorted({c.check for c in verdict.failed}),
+        "J1_ms": observed.tracking.get("J1_ms"),
+        "J2_pct": observed.tracking.get("J2_pct"),
+        # the gate before the pre-test: the critical-delay model against the identified delay
+        "model_only_admitted": crit is None or (ident is not None and crit >= 2.0 * ident),
+    }
+
+
+def tally(points: list[dict[str, Any]], admitted_key: str) -> dict[str, Any]:
+    """Confusion counts of one gate over points."""
+    c: Counter[str] = Counter()
+    for p in points:
+        adm, good = p[admitted_key], p["valid"]
+        c["admit_good" if adm and good else "admit_bad" if adm else "refuse_good" if good else "refuse_bad"] += 1  # fmt: skip
+    good = c["admit_good"] + c["refuse_good"]
+    return {
+        "points": len(points),
+        "observed_good": good,
+        "false_admits": c["admit_bad"],
+        "false_refusals": c["refuse_good"],
+        "false_refusal_pct": 100.0 * c["refuse_good"] / good if good else 0.0,
+        "true_admits": c["admit_good"],
+        "true_refusals": c["refuse_bad"],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the grid and write bench/results/gate_table.json."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one record, compensation on only")
+    ap.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    args = ap.parse_args(argv)
+    records = RECORDS[:1] if args.quick else RECORDS
+    comps = (True,) if args.quick else (True, False)
+    tasks = [
+        (case, params, d, comp, rid, CASES[case].default_scale)
+        for case, designs in DESIGNS.items()
+        for params in designs
+        for d in DELAYS_S
+        for comp in comps
+        for rid in records
+    ]
+    started = time.perf_counter()
+    one_point(tasks[0])  # compile and identify before forking
+    one_point(tasks[-1])
+    with mp.get_context("fork").Pool(args.workers) as pool:
+        points = pool.map(one_point, tasks, chunksize=4)
+    rows: list[Row] = []
+    summary: dict[str, Any] = {}
+    for case in DESIGNS:
+        sel = [p for p in points if p["case"] == case]
+        gate, model = tally(sel, "admitted"), tally(sel, "model_only_admitted")
+        summary[case] = {"gate": gate, "model_only": model}
+        n = f"{gate['points']} tests, {gate['observed_good']} observed good"
+        rows += [
+            Row(f"{case}: false admits", gate["false_admits"], "", 1.0, "lower", "{:.0f}", n),
+            Row(f"{case}: false refusals", gate["false_refusal_pct"], "%", 10.0, "at_most",
+                "{:.1f}", f"{gate['false_refusals']} of {gate['observed_good']}"),
+            Row(f"{case}: model-only gate (before), false admits / refusals",
+                model["false_admits"], "", note=f"{model['false_refusals']} false refusals"),
+        ]  # fmt: skip
+    data = {
+        "delays_s": list(DELAYS_S),
+        "designs": DESIGNS,
+        "records": list(records),
+        "compensation": list(comps),
+        "summary": summary,
+        "points": points,
+        "wall_s": round(time.perf_counter() - started, 1),
+    }
+    report("gate_table", "Stability gate: predicted vs observed over designs x delays", rows, data)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

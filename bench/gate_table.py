@@ -31,6 +31,7 @@ from bench.common import Row, report
 from rtho.catalog import load_record
 from rtho.rths.loop import TestRequest, assess_result, run_test
 from rtho.rths.rigs import make_rig
+from rtho.rths.stability import PRETEST_FRACTION
 from rtho.spec import CASES, required_rig_kind
 
 RATE_HZ = 1024
@@ -46,15 +47,25 @@ DESIGNS: dict[str, list[dict[str, float]]] = {
         {"eta": 1.0, "omega_f": 15.0},
     ],
 }
-RECORDS = ("LA02-standin", "FF01a_RSN953_NORTHR_MUL009")
+RECORDS = ("LA02-standin", "FF01a")  # at the case default scales
 
 
-def one_point(task: tuple[str, dict[str, float], float, bool, str, float]) -> dict[str, Any]:
+def one_point(
+    task: tuple[str, dict[str, float], float, bool, str, float, float],
+) -> dict[str, Any]:
     """Gate prediction and observed outcome of one design at one injected delay."""
-    case, params, delay_s, compensation, record_id, scale = task
+    case, params, delay_s, compensation, record_id, scale, fraction = task
     record = load_record(record_id)
     options = {"transport_delay_s": delay_s, "compensation": compensation}
-    base = TestRequest(case, "rths", params, record, scale, rate_hz=RATE_HZ, options=options)
+    base = TestRequest(
+        case,
+        "rths",
+        params,
+        record,
+        scale,
+        rate_hz=RATE_HZ,
+        options={**options, "pretest_fraction": fraction},
+    )
     gated = run_test(base)
     rig = make_rig(required_rig_kind(case, "rths"))
     observed = run_test(
@@ -110,11 +121,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one record, compensation on only")
     ap.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    ap.add_argument(
+        "--pretest-fraction",
+        type=float,
+        default=PRETEST_FRACTION,
+        help=f"the pre-test's amplitude, x the scale (default {PRETEST_FRACTION}); another value "
+        "writes gate_table_pretest<percent>.json",
+    )
     args = ap.parse_args(argv)
     records = RECORDS[:1] if args.quick else RECORDS
     comps = (True,) if args.quick else (True, False)
     tasks = [
-        (case, params, d, comp, rid, CASES[case].default_scale)
+        (case, params, d, comp, rid, CASES[case].default_scale, args.pretest_fraction)
         for case, designs in DESIGNS.items()
         for params in designs
         for d in DELAYS_S
@@ -145,11 +163,16 @@ def main(argv: list[str] | None = None) -> int:
         "designs": DESIGNS,
         "records": list(records),
         "compensation": list(comps),
+        "pretest_fraction": args.pretest_fraction,
         "summary": summary,
         "points": points,
         "wall_s": round(time.perf_counter() - started, 1),
     }
-    report("gate_table", "Stability gate: predicted vs observed over designs x delays", rows, data)
+    name = "gate_table"
+    if args.pretest_fraction != PRETEST_FRACTION:
+        name += f"_pretest{round(100 * args.pretest_fraction)}"
+    title = f"Stability gate (pre-test at {args.pretest_fraction:.0%}): predicted vs observed"
+    report(name, title, rows, data)
     return 0
 
 

@@ -71,6 +71,7 @@ from rtho.rths.rigs import (
 from rtho.rths.stability import (
     CODE_REASONS,
     PRETEST_FRACTION,
+    PRETEST_S,
     Pretest,
     check_stability,
     divergence_code,
@@ -101,6 +102,8 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "perturb_plant": False,
     "perturb_scale": 1.0,  # x the plant's relative 1-sigma (rtho.rths.plants), with perturb_plant
     "gate": True,
+    "pretest_s": PRETEST_S,  # the gate's pre-test: excerpt length (s) and amplitude (x scale)
+    "pretest_fraction": PRETEST_FRACTION,
     "lead_s": 0.0,  # ours: extra polynomial lead of the target (s)
     "kp_feedback": 0.0,  # ours: proportional feedback on the tracking error (-)
     "force_feedforward": False,  # ours: add κ·f_desired (identified force compliance), case 2
@@ -1109,8 +1112,8 @@ def _run_test(
 def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> Pretest:
     """Run the candidate's pre-test on the same rig with the same options (gate off).
 
-    PRETEST_S of the record around its peak at PRETEST_FRACTION of the scale
-    (`stability.pretest_record`): the gate then sees the loop it guards, the candidate's control,
+    options pretest_s of the record around its peak at pretest_fraction of the scale
+    (`stability.pretest_record`; defaults PRETEST_S, PRETEST_FRACTION): the gate then sees the loop it guards, the candidate's control,
     the current path and any link delay included. Its verdict is `rtho.validity`'s with one
     substitution: the delay check uses the delay fitted on the tracking channels
     (`tracking.fitted_delay_ms`), because J1's correlation peak is flat on a short excerpt of slow
@@ -1118,11 +1121,17 @@ def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> 
     """
     from rtho.validity import Check
 
+    opts = {**DEFAULT_OPTIONS, **(request.options or {})}
+    duration, fraction = float(opts["pretest_s"]), float(opts["pretest_fraction"])
+    if not (math.isfinite(duration) and duration >= 1.0):
+        raise ValueError(f"options.pretest_s must be >= 1 s, got {duration}")
+    if not (math.isfinite(fraction) and 0.0 < fraction <= 1.0):
+        raise ValueError(f"options.pretest_fraction must be in (0, 1], got {fraction}")
     pre = run_test(
         replace(
             request,
-            record=pretest_record(request.record),
-            scale=PRETEST_FRACTION * float(request.scale),
+            record=pretest_record(request.record, duration),
+            scale=fraction * float(request.scale),
             identification=identification,
             options={**(request.options or {}), "gate": False, "reference": False},
         ),
@@ -1152,6 +1161,8 @@ def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> 
         delay,
         not failed,
         tuple(c.model_dump() for c in failed),
+        duration,
+        fraction,
     )
 
 

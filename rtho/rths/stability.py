@@ -11,15 +11,27 @@ the reference spectral-abscissa sweep (`critical_delay_sweep`: log-spaced scan, 
 ≈ 160 eigenproblems) as the fallback; both give the same τ_cr to ~1e-13 relative over c_b =
 0.01-500 N·s/m (tests/unit/test_stability.py). The loop model depends only on c_b (case 1) and
 on nothing of the candidate (case 2), so τ_cr is cached on exactly that. The expected delay is
-the identified
-residual delay (compensation on: measured FRF over the model's FRF; off: the identified plant's
-own equivalent delay) plus one loop step for the interface (force sample-and-hold). The gate
-refuses when τ_cr < margin × τ_expected (margin 2 by default, ours).
+the identified residual delay (compensation on: measured FRF over the model's FRF; off: the
+identified plant's own equivalent delay) or, when larger, the loop delay the candidate's
+pre-test measured, plus one loop step for the interface (force sample-and-hold).
+
+The pre-test (run by `rtho.rths.loop` when the gate is on and the model admits): the same
+candidate on the same rig with the same options, PRETEST_S of the record around its peak
+(`pretest_record`) at PRETEST_FRACTION of the scale. It sees what the model cannot: the
+candidate's control, the delay line on the current command as well as the displacement, a link
+delay or gain error that the identification did not contain. Its channels are judged by
+`rtho.validity` (the delay check on the fitted loop delay, see `loop._pretest`).
 
 - Case 1: numerical base (m_b, c_b, k_b) and the nominal physical 2-DOF specimen (5 %); the table
-  reproduces the base motion delayed by τ and the specimen's base shear acts on the base.
+  reproduces the base motion delayed by τ and the specimen's base shear acts on the base. The
+  gate refuses when τ_cr < margin × τ_expected (margin 2 by default, ours), then when the
+  pre-test is invalid.
 - Case 2: numerical five-story building; the MR damper is linearised as k_eq x + c_eq ẋ from a
-  10-mm, 0.4-Hz sinusoid (ours) at 0 A and at I_max, the worse of the two is used.
+  10-mm, 0.4-Hz sinusoid (ours) at 0 A and at I_max, the worse of the two is used. This model
+  ignores the candidate (RILD's η, ω_f and the clipped-optimal switching) and the current path;
+  against the nonlinear loop (bench/gate_table.py) it put the critical delay at 28 ms where
+  the loop stayed bounded at 120 ms of round trip. So case 2's gate is empirical: its τ_cr is
+  reported, and the pre-test's verdict decides.
 
 Online detector: `divergence_code` flags a running test whose tracking error or numerical
 interface drift exceeds its limit, or whose numbers are no longer finite; the loop then clamps,
@@ -452,16 +464,18 @@ class Pretest:
     delay_ms: float
     valid: bool
     failed: tuple[dict[str, Any], ...] = ()
+    duration_s: float = PRETEST_S
+    fraction: float = PRETEST_FRACTION
 
 
-def pretest_record(record: GroundMotion) -> GroundMotion:
-    """The pre-test excitation: PRETEST_S of the record around its peak, Tukey-tapered (ours).
+def pretest_record(record: GroundMotion, duration_s: float = PRETEST_S) -> GroundMotion:
+    """The pre-test excitation: duration_s of the record around its peak, Tukey-tapered (ours).
 
     The strongest part of the record drives the loop hardest, so a short excerpt of it shows the
     loop's delay and tracking; the taper (half the window) starts and ends it at rest. The loop
-    scales it by PRETEST_FRACTION of the test's scale.
+    scales it (PRETEST_FRACTION of the test's scale by default).
     """
-    n = max(8, round(PRETEST_S / record.dt))
+    n = max(8, round(duration_s / record.dt))
     acc = np.asarray(record.acc, dtype=np.float64)
     if acc.size <= n:
         i0 = 0
@@ -546,8 +560,8 @@ def check_stability(
             "delay_ms": pretest.delay_ms if math.isfinite(pretest.delay_ms) else None,
             "valid": pretest.valid,
             "failed": list(pretest.failed),
-            "duration_s": PRETEST_S,
-            "amplitude_fraction": PRETEST_FRACTION,
+            "duration_s": pretest.duration_s,
+            "amplitude_fraction": pretest.fraction,
         }
     if not math.isfinite(tau_exp):
         return GateDecision(
@@ -568,7 +582,7 @@ def check_stability(
     if pretest is not None and (pretest.status != "completed" or not pretest.valid):
         why = pretest.reason if pretest.status != "completed" else _failed_text(pretest.failed)
         reason = (
-            f"refused: the {PRETEST_S:g}-s pre-test at {PRETEST_FRACTION:.0%} amplitude of "
+            f"refused: the {pretest.duration_s:g}-s pre-test at {pretest.fraction:.0%} amplitude of "
             f"{design} was {pretest.status}: {why}"
         )
         return GateDecision(False, reason, float(min(margin, 1e9)), details)

@@ -36,6 +36,7 @@ BENCHES: dict[str, tuple[list[str], list[str], float]] = {
     "campaign": ([], ["--quick"], 0.40),
     "memory": ([], ["--quick"], 0.07),
     "verdict": ([], ["--quick"], 0.02),
+    "gate_table": ([], ["--quick"], 0.05),
     # quick forms: 4 RTHS tests per design for the mean objective (its own cached reference)
     "tests_until_stop": (
         ["--quick", "--repeats", "4"],

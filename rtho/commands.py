@@ -17,42 +17,60 @@ from typing import Any
 import click
 from pydantic import ValidationError
 
-from rtho.spec import CASES, StudySpec, load_spec
+from rtho.spec import CASES, RTHSOptions, StudySpec, check_params, load_spec
 
 
 def _parse_sets(case: str, pairs: tuple[str, ...]) -> dict[str, float]:
     """Parse `--set name=value` pairs into design-variable values, checking names and bounds."""
-    info = CASES[case]
     params: dict[str, float] = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        if not sep:
+            raise click.BadParameter(f"expected name=value, got {pair!r}", param_hint="--set")
+        try:
+            params[name.strip()] = float(text)
+        except ValueError:
+            raise click.BadParameter(
+                f"{name.strip()}: {text!r} is not a number", param_hint="--set"
+            ) from None
+    try:
+        check_params(case, params)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--set") from None
+    return params
+
+
+def _parse_rig_options(pairs: tuple[str, ...]) -> dict[str, float]:
+    """Parse `--rig-option NAME=VALUE` (fault injection) through the spec's own validation."""
+    from rtho.rths.rigs import FAULT_OPTIONS
+
+    raw: dict[str, float] = {}
     for pair in pairs:
         name, sep, text = pair.partition("=")
         name = name.strip()
         if not sep:
-            raise click.BadParameter(f"expected name=value, got {pair!r}", param_hint="--set")
-        if name not in info.variables:
             raise click.BadParameter(
-                f"unknown variable {name!r} for case {case}; it takes {sorted(info.variables)}",
-                param_hint="--set",
+                f"expected NAME=VALUE, got {pair!r}", param_hint="--rig-option"
+            )
+        if name not in FAULT_OPTIONS:
+            raise click.BadParameter(
+                f"unknown rig option {name!r}; known: {sorted(FAULT_OPTIONS)}",
+                param_hint="--rig-option",
             )
         try:
-            value = float(text)
+            raw[name] = float(text)
         except ValueError:
             raise click.BadParameter(
-                f"{name}: {text!r} is not a number", param_hint="--set"
+                f"{name}: {text!r} is not a number", param_hint="--rig-option"
             ) from None
-        var = info.variables[name]
-        if not math.isfinite(value):
-            raise click.BadParameter(f"{name} must be finite", param_hint="--set")
-        if not var.lower <= value <= var.upper:
-            raise click.BadParameter(
-                f"{name}={value} is outside the case bounds [{var.lower}, {var.upper}] {var.unit}",
-                param_hint="--set",
-            )
-        params[name] = value
-    missing = sorted(set(info.variables) - set(params))
-    if missing:
-        raise click.BadParameter(f"missing values for {missing}", param_hint="--set")
-    return params
+    try:
+        opts = RTHSOptions.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise click.BadParameter(
+            f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}", param_hint="--rig-option"
+        ) from None
+    return {name: getattr(opts, name) for name in raw}
 
 
 def _load_record(record: str) -> Any:
@@ -160,9 +178,24 @@ def _export(channels: Any, path: Path) -> None:
     help="Run against the wall clock (as on hardware) or as fast as possible.",
 )
 @click.option(
+    "--gate/--no-gate",
+    default=True,
+    show_default=True,
+    help="RTHS only: the pre-test stability gate (a refused test does not run).",
+)
+@click.option(
     "--reference",
     is_flag=True,
     help="RTHS only: also run the numerical model and report J4-J9 against it.",
+)
+@click.option(
+    "--rig-option",
+    "rig_options",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="RTHS only, fault injection in the simulated rig (repeatable): transport_delay_s "
+    "(extra link delay both ways, s), sensor_dropout_s (the displacement sensor freezes from "
+    "then on, s), gain_error (actuator gain x (1 + e)).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @click.option(
@@ -180,7 +213,9 @@ def simulate(
     seed: int,
     compensation: bool,
     paced: bool,
+    gate: bool,
     reference: bool,
+    rig_options: tuple[str, ...],
     as_json: bool,
     export: Path | None,
 ) -> None:
@@ -188,14 +223,21 @@ def simulate(
 
     Prints peak absolute acceleration (m/s²), peak isolation drift (m) and per-floor peaks; in
     RTHS mode also the tracking criteria (J1 delay in ms, J2/J3 in %; with --reference J4-J9 in %
-    against the numerical model) and loop timing.
+    against the numerical model) and loop timing; always the validity verdict (`valid`, and each
+    failed check with its value and limit, `rtho.validity`). Exits 2 unless the test completed
+    and is valid.
     """
-    from rtho.rths.loop import TestRequest, run_test
+    from rtho.rths.loop import TestRequest, assess_result, run_test
+    from rtho.rths.rigs import make_rig
+    from rtho.spec import required_rig_kind
 
     if not (math.isfinite(scale) and scale > 0):
         raise click.BadParameter("scale must be a finite number > 0", param_hint="--scale")
     if reference and mode != "rths":
         raise click.BadParameter("--reference needs --mode rths", param_hint="--reference")
+    if rig_options and mode != "rths":
+        raise click.BadParameter("--rig-option needs --mode rths", param_hint="--rig-option")
+    faults = _parse_rig_options(rig_options)
     params = _parse_sets(case, sets)
     gm = _load_record(record)
     request = TestRequest(
@@ -207,9 +249,11 @@ def simulate(
         rate_hz=rate_hz,
         seed=seed,
         paced=paced,
-        options={"compensation": compensation, "reference": reference},
+        options={"compensation": compensation, "reference": reference, "gate": gate, **faults},
     )
-    result = run_test(request)
+    rig = make_rig(required_rig_kind(case, mode))
+    result = run_test(request, rig=rig)
+    verdict = assess_result(result, case, rig)
     summary = _result_json(
         result,
         {
@@ -220,8 +264,11 @@ def simulate(
             "scale": scale,
             "rate_hz": rate_hz,
             "seed": seed,
+            **({"rig_options": faults} if faults else {}),
         },
     )
+    summary["valid"] = verdict.valid
+    summary["failed"] = [c.model_dump() for c in verdict.failed]
     if export is not None:
         _export(result.channels, export)
         summary["export"] = str(export)
@@ -229,11 +276,15 @@ def simulate(
         click.echo(json.dumps(summary, indent=2))
     else:
         click.echo(f"{case} {mode} {params} under {record} x{scale}: {result.status}")
-        click.echo(f"  peak absolute acceleration {summary['peak_abs_acc']:.4f} m/s^2")
-        click.echo(f"  peak isolation drift       {summary['peak_drift'] * 100:.3f} cm")
+        if result.metrics:
+            click.echo(f"  peak absolute acceleration {summary['peak_abs_acc']:.4f} m/s^2")
+            click.echo(f"  peak isolation drift       {summary['peak_drift'] * 100:.3f} cm")
+        else:
+            click.echo(f"  {result.reason}")
         if mode != "numerical" and result.tracking:
             click.echo(f"  tracking: {json.dumps(result.tracking)}")
-    if result.status != "completed":
+        click.echo(f"  valid: {'yes' if verdict.valid else 'no, ' + verdict.reason}")
+    if result.status != "completed" or not verdict.valid:
         sys.exit(2)
 
 

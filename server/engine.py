@@ -26,8 +26,9 @@ An illegal transition raises `IllegalTransition` (HTTP 409).
   (`rtho.validity.assess_test`, the study's `acceptance`). An invalid one (completed or
   aborted) is kept as an `invalid_results` row with its reason, never scored, answered 422
   naming the failed checks, and its test re-queued (or `failed` on its last attempt, the
-  attempts limit holds), with a `test.invalid` event. A refused test (the stability gate) is
-  accepted as before, not valid, and scored infeasible.
+  attempts limit holds), with a `test.invalid` event. A test the stability gate refused is
+  re-queued the same way (another rig may run it) but does not count towards needs_attention;
+  refused on its last attempt it fails and its candidate is scored infeasible.
 - Needs attention: when a candidate fails acceptance a second time (and its test was
   re-queued), a running study becomes `needs_attention`: no new tests are handed out (as a
   deferred pause), in-flight tests finish, until an operator resumes (the test re-runs),
@@ -1063,7 +1064,7 @@ class Engine:
         if upload.sha256 is not None:
             self._store_blob_early(row, token, upload.blob, upload.sha256)
         failed = [c.model_dump() for c in verdict.failed]
-        if not verdict.valid and upload.meta.get("status") != "refused":
+        if not verdict.valid:
             self._reject(test_id, upload, failed, user_id)  # raises InvalidTest (422)
         job: dict[str, Any] | None = None
         claim_error: str | None = None
@@ -1132,8 +1133,10 @@ class Engine:
 
         On the test's last attempt the test is `failed` (its candidate scored infeasible, with
         the verdict as reason). A candidate's second invalid upload whose test was re-queued
-        puts a running study in `needs_attention`. An identical repeat of an invalid upload
-        changes nothing and is answered with the same 422.
+        puts a running study in `needs_attention`. A test the stability gate refused is re-queued
+        too (another rig may run it; a faulty one says nothing of the design) but never calls
+        for attention: refused on every attempt it fails and is scored infeasible. An identical
+        repeat of an invalid upload changes nothing and is answered with the same 422.
         """
         token = str(upload.meta.get("lease_token") or "")
         sha = upload.sha256 or hashlib.sha256(upload.blob).hexdigest()
@@ -1198,9 +1201,13 @@ class Engine:
             times = session.execute(
                 select(func.count())
                 .select_from(InvalidResult)
-                .where(InvalidResult.candidate_id == test.candidate_id)
+                .where(
+                    InvalidResult.candidate_id == test.candidate_id,
+                    InvalidResult.status != "refused",
+                )
             ).scalar_one()
-            if not last and times >= 2 and study.status == "running":
+            refused = upload.meta.get("status") == "refused"
+            if not last and not refused and times >= 2 and study.status == "running":
                 self._transition(
                     session,
                     study,
@@ -1228,7 +1235,7 @@ class Engine:
             twice = (
                 select(InvalidResult.candidate_id)
                 .join(TestJob, TestJob.id == InvalidResult.test_id)
-                .where(TestJob.study_id == study.id)
+                .where(TestJob.study_id == study.id, InvalidResult.status != "refused")
                 .group_by(InvalidResult.candidate_id)
                 .having(func.count() >= 2)
             )

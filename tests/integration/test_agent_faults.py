@@ -424,3 +424,70 @@ def test_simulated_rths_agents_share_one_identification(lab: dict[str, Any]) -> 
     tests = _tests(op, study_id)
     assert len(tests) == 4 and all(t["status"] == "done" for t in tests), tests
     assert all(t["attempts"] == 1 for t in tests)
+
+
+def test_a_delayed_case2_agent_beside_a_healthy_one_scores_no_invalid_test(
+    lab: dict[str, Any],
+) -> None:
+    """Two sim-actuator-mr agents, one with 50 ms of extra link delay (rig_config
+    transport_delay_s: 0.05): its tests are judged not valid (refused by the gate's pre-test or
+    failing acceptance), kept with their reasons and re-run; the study completes with every
+    scored candidate measured by valid tests only."""
+    op: RthoClient = lab["op"]
+    server: Server = lab["server"]
+    spec = {
+        "name": "delayed rig",
+        "case": "five-story-mr",
+        "mode": "rths",
+        "rate_hz": 1024,
+        "records": [{"id": "LA02-standin", "scale": 0.2}],
+        "optimizer": {"name": "pso", "seed": 2, "settings": {"swarm_size": 3, "max_iterations": 2}},
+    }
+    study_id = int(op.create_study(spec)["id"])
+    slow_cfg = server.root / "slow.yaml"
+    slow_cfg.write_text("rig_config: {transport_delay_s: 0.05}\n")
+    slow = lab["agent"](
+        "slow",
+        "--unpaced",
+        "--exit-when-idle",
+        "5",
+        "--config",
+        str(slow_cfg),
+        rig="sim-actuator-mr",
+    )
+    wait_for(
+        lambda: any(t["invalid_uploads"] for t in _tests(op, study_id)),
+        180,
+        "the delayed rig's first invalid upload",
+    )
+    healthy = lab["agent"]("healthy", "--unpaced", "--exit-when-idle", "5", rig="sim-actuator-mr")
+
+    def finished() -> bool:
+        status = op.get_study(study_id)["status"]
+        if status == "needs_attention":  # the delayed rig had the same candidate twice
+            op.resume(study_id)
+        return status in ("completed", "stopped", "failed")
+
+    wait_for(finished, 300, "the two-agent case-2 study to complete")
+    assert op.get_study(study_id)["status"] == "completed"
+    assert slow.wait(60) == 0 and healthy.wait(60) == 0
+    assert "not valid and re-queued it" in slow.text()
+    tests = {t["id"]: t for t in _tests(op, study_id)}
+    by_candidate: dict[int, list[dict[str, Any]]] = {}
+    for t in tests.values():
+        by_candidate.setdefault(t["candidate_id"], []).append(t)
+    for cand in op.candidates(study_id):
+        if cand["status"] == "scored":  # measured: by valid tests only
+            assert all(t["valid"] is True for t in by_candidate[cand["id"]]), cand
+            assert all(t["result_status"] == "completed" for t in by_candidate[cand["id"]])
+        else:  # given up after its attempts: no measurement, with the reason
+            assert cand["objective"] is None and "invalid" in cand["reason"], cand
+    refused = [t for t in tests.values() if t["invalid_uploads"]]
+    assert refused
+    for t in refused:  # every invalid upload is visible with its reason
+        detail = op.get_test(t["id"])
+        assert len(detail["invalid_results"]) == t["invalid_uploads"]
+        for row in detail["invalid_results"]:
+            assert row["reason"] and row["failed"], row
+    scored = [t for t in tests.values() if t["status"] == "done"]
+    assert all(t["valid"] for t in scored)

@@ -373,3 +373,33 @@ def test_the_cli_shows_the_verdicts_and_skips(
         assert again.exit_code != 0 and "409" in again.output
         stopped = runner.invoke(main, ["study", "stop", str(sid), *base])
         assert stopped.exit_code == 0 and "stopped" in stopped.output, stopped.output
+
+
+def test_a_gate_refusal_is_rerun_and_never_calls_for_attention(
+    client: TestClient, tokens: dict[str, str], make_channels: Any
+) -> None:
+    sid, agent = _fake_study(client, tokens, make_channels)
+    token = tokens["agent"]
+    empty = Channels(dt=1 / 256)
+    empty.add("t", np.zeros(0), "s")
+    blob = empty.to_npz_bytes()
+    for attempt in (1, 2, 3):
+        job = _claim(client, token, agent)
+        assert job is not None and job["attempt"] == attempt
+        meta = {
+            "lease_token": job["lease_token"],
+            "status": "refused",
+            "reason": "refused: predicted critical delay below the loop's",
+            "channels_sha256": hashlib.sha256(blob).hexdigest(),
+        }
+        r = client.post(
+            f"/api/tests/{job['test_id']}/result",
+            data={"meta": json.dumps(meta)},
+            files={"channels": ("c.npz", blob)},
+            headers=_h(token),
+        )
+        assert r.status_code == 422 and r.json()["detail"][0]["check"] == "status"
+        assert _status(client, tokens, sid) == "running"
+    test = client.get(f"/api/tests/{job['test_id']}", headers=_h(tokens["viewer"])).json()
+    assert test["status"] == "queued" and test["invalid_uploads"] == 3
+    assert "predicted critical delay" in test["invalid_results"][0]["reason"]

@@ -20,6 +20,7 @@ import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from support.channels import edited
 from support.specs import small_pso_spec
 
 from rtho.channels import Channels
@@ -89,15 +90,6 @@ def _measured(job: dict[str, Any]) -> Channels:
     return result.channels
 
 
-def _edit(ch: Channels, change: Callable[[dict[str, np.ndarray]], None], dt: float | None = None):
-    data = {k: np.array(v) for k, v in ch.data.items()}
-    change(data)
-    out = Channels(dt=ch.dt if dt is None else dt)
-    for name, values in data.items():
-        out.add(name, values, ch.units.get(name, ""))
-    return out
-
-
 def _truncated(d: dict[str, np.ndarray]) -> None:
     d.update({k: v[:3] for k, v in d.items()})
 
@@ -138,8 +130,8 @@ DAMAGES: list[tuple[str, str, Callable[[dict[str, np.ndarray]], None] | None]] =
 
 def _damaged(ch: Channels, damage: Callable[[dict[str, np.ndarray]], None] | None) -> Channels:
     if damage is None:  # the same samples labelled as 512 Hz
-        return _edit(ch, lambda d: d.update(t=d["t"] / 2), dt=ch.dt / 2)
-    return _edit(ch, damage)
+        return edited(ch, lambda d: d.update(t=d["t"] / 2), dt=ch.dt / 2)
+    return edited(ch, damage)
 
 
 def test_each_check_refuses_its_damaged_upload_and_accepts_the_measured_one(
@@ -240,7 +232,7 @@ def _fail_twice(client: TestClient, tokens: dict[str, str], agent: int, make_cha
         job = _claim(client, token, agent)
         assert job is not None and (tid is None or job["test_id"] == tid)
         tid = job["test_id"]
-        short = _edit(make_channels(job), _truncated_numerical)
+        short = edited(make_channels(job), _truncated_numerical)
         r = _post(client, token, job, short.to_npz_bytes())
         assert r.status_code == 422 and r.json()["detail"][0]["check"] == "samples", attempt
     return tid

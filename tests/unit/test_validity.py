@@ -3,12 +3,12 @@ the damaged copies it is meant to catch, with the value, limit and unit it measu
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from support.channels import edited
 
 from rtho.catalog import load_record
 from rtho.channels import Channels
@@ -45,15 +45,6 @@ def runs() -> dict[tuple[str, str], tuple[Channels, Expectation]]:
     return out
 
 
-def _edit(ch: Channels, change: Callable[[dict[str, np.ndarray]], None], dt: float | None = None):
-    data = {k: np.array(v) for k, v in ch.data.items()}
-    change(data)
-    out = Channels(dt=ch.dt if dt is None else dt)
-    for name, values in data.items():
-        out.add(name, values, ch.units.get(name, ""))
-    return out
-
-
 def _failed(verdict: Verdict) -> dict[str, dict]:
     return {c.check: c.model_dump() for c in verdict.failed}
 
@@ -77,26 +68,26 @@ def test_real_simulated_tests_are_valid(runs, key) -> None:
 
 def test_truncated_upload_fails_samples(runs) -> None:
     ch, expected = runs[("five-story-mr", "rths")]
-    short = _edit(ch, lambda d: d.update({k: v[:3] for k, v in d.items()}))
+    short = edited(ch, lambda d: d.update({k: v[:3] for k, v in d.items()}))
     failed = _failed(assess_test(short, expected=expected))
     assert failed["samples"]["value"] == 3
     assert failed["samples"]["limit"] == expected.n_samples
     assert failed["samples"]["unit"] == "samples"
     # one sample either way is within tolerance
-    one_less = _edit(ch, lambda d: d.update({k: v[:-1] for k, v in d.items()}))
+    one_less = edited(ch, lambda d: d.update({k: v[:-1] for k, v in d.items()}))
     assert "samples" not in _failed(assess_test(one_less, expected=expected))
-    two_less = _edit(ch, lambda d: d.update({k: v[:-2] for k, v in d.items()}))
+    two_less = edited(ch, lambda d: d.update({k: v[:-2] for k, v in d.items()}))
     assert "samples" in _failed(assess_test(two_less, expected=expected))
 
 
 def test_wrong_rate_fails_time(runs) -> None:
     ch, expected = runs[("two-story", "numerical")]
-    fast = _edit(ch, lambda d: d.update(t=d["t"] / 2.0), dt=ch.dt / 2.0)
+    fast = edited(ch, lambda d: d.update(t=d["t"] / 2.0), dt=ch.dt / 2.0)
     failed = _failed(assess_test(fast, expected=expected))
     assert failed["time"]["value"] == pytest.approx(1 / 512)
     assert failed["time"]["limit"] == pytest.approx(1 / 256)
     # the right dt but a t column at another rate
-    bad_t = _edit(ch, lambda d: d.update(t=d["t"] * 2.0))
+    bad_t = edited(ch, lambda d: d.update(t=d["t"] * 2.0))
     assert _failed(assess_test(bad_t, expected=expected))["time"]["channel"] == "t"
 
 
@@ -106,13 +97,13 @@ def test_time_must_increase(runs) -> None:
     def swap(d: dict[str, np.ndarray]) -> None:
         d["t"][10], d["t"][11] = d["t"][11], d["t"][10]
 
-    failed = _failed(assess_test(_edit(ch, swap), expected=expected))
+    failed = _failed(assess_test(edited(ch, swap), expected=expected))
     assert "strictly increasing" in failed["time"]["message"]
 
 
 def test_missing_channel_fails_channels(runs) -> None:
     ch, expected = runs[("five-story-mr", "rths")]
-    cut = _edit(ch, lambda d: d.pop("damper_force"))
+    cut = edited(ch, lambda d: d.pop("damper_force"))
     failed = _failed(assess_test(cut, expected=expected))
     assert "damper_force" in failed["channels"]["message"]
     assert failed["channels"]["value"] == 1
@@ -120,7 +111,7 @@ def test_missing_channel_fails_channels(runs) -> None:
 
 def test_integer_channel_fails_dtype(runs) -> None:
     ch, expected = runs[("two-story", "numerical")]
-    ints = _edit(ch, lambda d: d.update(disp_base=(d["disp_base"] * 1e6).astype(np.int32)))
+    ints = edited(ch, lambda d: d.update(disp_base=(d["disp_base"] * 1e6).astype(np.int32)))
     failed = _failed(assess_test(ints, expected=expected))
     assert failed["dtype"]["channel"] == "disp_base"
 
@@ -131,7 +122,7 @@ def test_non_finite_fails_finite(runs) -> None:
     def nan(d: dict[str, np.ndarray]) -> None:
         d["acc_floor1"][100:103] = np.nan
 
-    failed = _failed(assess_test(_edit(ch, nan), expected=expected))
+    failed = _failed(assess_test(edited(ch, nan), expected=expected))
     assert failed["finite"]["channel"] == "acc_floor1"
     assert failed["finite"]["value"] == 3
 
@@ -142,7 +133,7 @@ def test_out_of_range_fails_range(runs) -> None:
     def over(d: dict[str, np.ndarray]) -> None:
         d["damper_current"][50] = 3.0  # the driver gives 0-2.5 A
 
-    failed = _failed(assess_test(_edit(ch, over), expected=expected))
+    failed = _failed(assess_test(edited(ch, over), expected=expected))
     assert failed["range"]["channel"] == "damper_current"
     assert failed["range"]["value"] == 3.0 and failed["range"]["limit"] == 2.5
     c1, e1 = runs[("two-story", "rths")]
@@ -150,7 +141,7 @@ def test_out_of_range_fails_range(runs) -> None:
     def g6(d: dict[str, np.ndarray]) -> None:
         d["acc_floor2"][200] = 6 * 9.80665  # beyond the ±5 g accelerometer
 
-    assert _failed(assess_test(_edit(c1, g6), expected=e1))["range"]["channel"] == "acc_floor2"
+    assert _failed(assess_test(edited(c1, g6), expected=e1))["range"]["channel"] == "acc_floor2"
 
 
 def test_flat_lined_sensor_fails_flat_line(runs) -> None:
@@ -161,7 +152,7 @@ def test_flat_lined_sensor_fails_flat_line(runs) -> None:
         k = 10 * RATE  # the LVDT freezes at 10 s
         d["measured_disp"][k:] = d["measured_disp"][k]
 
-    failed = _failed(assess_test(_edit(ch, freeze), expected=expected))
+    failed = _failed(assess_test(edited(ch, freeze), expected=expected))
     assert failed["flat_line"]["channel"] == "measured_disp"
     assert failed["flat_line"]["value"] > 40.0  # seconds frozen
     assert failed["flat_line"]["limit"] == 0.5
@@ -177,7 +168,7 @@ def test_tracking_error_fails_j2_and_acceptance_is_per_study(runs) -> None:
             np.float32
         )
 
-    failed = _failed(assess_test(_edit(ch, noisy), expected=expected))
+    failed = _failed(assess_test(edited(ch, noisy), expected=expected))
     assert failed["J2"]["value"] == pytest.approx(20.0, rel=0.1)
     assert failed["J2"]["limit"] == 5.0 and failed["J2"]["unit"] == "%"
     # the real test's J2 (about 1 %) passes the default and fails a study's stricter limit
@@ -193,7 +184,7 @@ def test_delayed_measurement_fails_j1_and_interface_energy(runs) -> None:
         xm = d["measured_disp"]
         d["measured_disp"] = np.concatenate([np.full(lag, xm[0]), xm[:-lag]])
 
-    failed = _failed(assess_test(_edit(ch, delay), expected=expected))
+    failed = _failed(assess_test(edited(ch, delay), expected=expected))
     assert failed["J1"]["value"] == pytest.approx(30.0, abs=4.0)
     assert failed["J1"]["limit"] == 10.0
     assert failed["interface_energy"]["value"] > 3.0

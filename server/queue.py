@@ -72,6 +72,25 @@ class BadResult(QueueError):
     status = 422
 
 
+class InvalidTest(BadResult):
+    """An upload the validity verdict refused (HTTP 422): kept as an invalid result, the test
+    re-queued (or failed on its last attempt). `detail` names every failed check."""
+
+    def __init__(self, test_id: int, status: str, failed: list[dict[str, Any]]) -> None:
+        reason = "; ".join(str(c["message"]) for c in failed)
+        then = "re-queued" if status == QUEUED else status
+        super().__init__(f"test {test_id} is not valid ({then}): {reason}")
+        self.detail = [
+            {
+                "type": "invalid_test",
+                "loc": ["body", "channels", c["check"]],
+                "msg": f"{c['message']} (test {then})",
+                **c,
+            }
+            for c in failed
+        ]
+
+
 @dataclass(frozen=True)
 class Claimed:
     """A freshly claimed test row and its lease (the row's job fields come back with it)."""
@@ -283,13 +302,16 @@ def accept_result(
     store_blob: Any,
     metrics: dict[str, Any],
     digest: str | None = None,
+    failed: list[dict[str, Any]] | None = None,
 ) -> bool:
     """Record the result of `test` (a `lock_for_result` row, held with meta["lease_token"])
     exactly once; True if it was already there (an identical repeat: nothing written).
 
     `store_blob(bytes, sha256) -> sha256` writes the channels; `metrics` are the server's own,
     recomputed from the channels; `digest` is the blob's sha256 when the caller already
-    computed it from these very bytes. Prebuilt Core statements only (hot path).
+    computed it from these very bytes; `failed` the checks its verdict failed (a refused
+    test's; a result with failed checks is stored as not valid). Prebuilt Core statements only
+    (hot path).
     """
     token = str(meta.get("lease_token") or "")
     digest = digest or hashlib.sha256(blob).hexdigest()
@@ -318,6 +340,8 @@ def accept_result(
             "blob_sha256": sha,
             "bytes": len(blob),
             "created_at": now,
+            "valid": not failed,
+            "failed": list(failed or []),
         },
     )
     conn.execute(_MARK_DONE, {"tid": test.id, "sha": sha, "now": now})

@@ -59,10 +59,31 @@ from rtho.rths.compensation import Compensator, compensate
 from rtho.rths.identification import identify
 from rtho.rths.plants import actuator_exchange, ideal_mr_exchange, table_exchange
 from rtho.rths.rig import Rig, RigSetup
-from rtho.rths.rigs import NumericalRig, SimActuatorMR, SimShakeTable, delay_line, make_rig
-from rtho.rths.stability import CODE_REASONS, check_stability, divergence_code
-from rtho.rths.tracking import response_criteria, timing_stats, tracking_criteria
-from rtho.spec import CASES, required_rig_kind
+from rtho.rths.rigs import (
+    FAULT_OPTIONS,
+    NumericalRig,
+    SimActuatorMR,
+    SimShakeTable,
+    delay_line,
+    make_rig,
+    sensor_faults,
+)
+from rtho.rths.stability import (
+    CODE_REASONS,
+    PRETEST_FRACTION,
+    PRETEST_S,
+    Pretest,
+    check_stability,
+    divergence_code,
+    pretest_record,
+)
+from rtho.rths.tracking import (
+    fitted_delay_ms,
+    response_criteria,
+    timing_stats,
+    tracking_criteria,
+)
+from rtho.spec import CASES, check_params, required_rig_kind
 from rtho.structures import (
     TWO_STORY_BASE_MASS_KG,
     TWO_STORY_FLOOR_MASSES_KG,
@@ -81,6 +102,8 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "perturb_plant": False,
     "perturb_scale": 1.0,  # x the plant's relative 1-sigma (rtho.rths.plants), with perturb_plant
     "gate": True,
+    "pretest_s": PRETEST_S,  # the gate's pre-test: excerpt length (s) and amplitude (x scale)
+    "pretest_fraction": PRETEST_FRACTION,
     "lead_s": 0.0,  # ours: extra polynomial lead of the target (s)
     "kp_feedback": 0.0,  # ours: proportional feedback on the tracking error (-)
     "force_feedforward": False,  # ours: add κ·f_desired (identified force compliance), case 2
@@ -88,6 +111,10 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "identification_seed": 0,  # ours: the rig is identified once per process, like a lab does
     "reference": False,  # also run the numerical model and report J4-J9
     "control": "clipped-optimal",  # case 2: "clipped-optimal" | "passive-off" | "passive-on"
+    # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS); None: the rig's own
+    "transport_delay_s": None,
+    "sensor_dropout_s": None,
+    "gain_error": 0.0,
 }
 # Online divergence limits (ours): tracking error and numerical drift, per case.
 DIVERGENCE_LIMITS = {"two-story": (0.02, 0.10), "five-story-mr": (0.05, 0.30)}
@@ -288,6 +315,10 @@ def c1_rths_advance(
     qrange: np.ndarray,
     ring: np.ndarray,
     ridx: np.ndarray,
+    mring: np.ndarray,
+    mridx: np.ndarray,
+    fault: np.ndarray,
+    raw: np.ndarray,
     meas: np.ndarray,
     cmdv: np.ndarray,
     uv: np.ndarray,
@@ -308,7 +339,9 @@ def c1_rths_advance(
     for k in range(k0, k1):
         cmdv[0] = cs[4]
         delay_line(ring, ridx, cmdv, uv)
-        table_exchange(x, uv[0], Ad, Bd, Cm, Dm, noise, min(k, rows - 1), qstep, qrange, meas, work)
+        u = uv[0] * fault[0]
+        table_exchange(x, u, Ad, Bd, Cm, Dm, noise, min(k, rows - 1), qstep, qrange, raw, work)
+        sensor_faults(k, raw, fault, mring, mridx, meas)
         code = c1_control(k, meas, ag, xg, vg, Adn, Bdn, npar, coef, lim, cs, out)
         if code != 0:
             cs[5] = code
@@ -474,6 +507,10 @@ def c2_rths_advance(
     qrange: np.ndarray,
     ring: np.ndarray,
     ridx: np.ndarray,
+    mring: np.ndarray,
+    mridx: np.ndarray,
+    fault: np.ndarray,
+    raw: np.ndarray,
     meas: np.ndarray,
     cmdv: np.ndarray,
     uv: np.ndarray,
@@ -496,9 +533,9 @@ def c2_rths_advance(
         cmdv[0] = cs[2]
         cmdv[1] = cs[3]
         delay_line(ring, ridx, cmdv, uv)
-        actuator_exchange(
-            s, uv, p, mrp, nsub, h, noise, min(k, rows - 1), qstep, qrange, meas, work
-        )
+        uv[0] *= fault[0]
+        actuator_exchange(s, uv, p, mrp, nsub, h, noise, min(k, rows - 1), qstep, qrange, raw, work)
+        sensor_faults(k, raw, fault, mring, mridx, meas)
         code = c2_control(k, meas, ag, Adn, Bdn, Cacc, sn, npar, law, coef, lim, cs, out)
         if code != 0:
             cs[6] = code
@@ -639,9 +676,7 @@ def _validate(request: TestRequest) -> None:
         raise ValueError(f"mode: must be 'numerical', 'rths' or 'hardware', got {request.mode!r}")
     if not (isinstance(request.rate_hz, int | np.integer) and 256 <= request.rate_hz <= 8192):
         raise ValueError(f"rate_hz: must be an integer in 256..8192, got {request.rate_hz!r}")
-    for name in CASES[request.case].variables:
-        if name not in request.params or not np.isfinite(float(request.params[name])):
-            raise ValueError(f"params: case {request.case!r} needs a finite {name!r}")
+    check_params(request.case, request.params)
     if not isinstance(request.record, GroundMotion):
         raise ValueError("record: must be a rtho.ground_motions.GroundMotion")
 
@@ -811,6 +846,16 @@ def _run_test(
         decision = check_stability(
             case, request.params, identification, rate, compensation=bool(opts["compensation"])
         )
+        if opts["gate"] and decision.ok:
+            pre = _pretest(request, rig, identification)
+            decision = check_stability(
+                case,
+                request.params,
+                identification,
+                rate,
+                compensation=bool(opts["compensation"]),
+                pretest=pre,
+            )
         gate = decision.to_dict()
         gate["enforced"] = bool(opts["gate"])
         if opts["gate"] and not decision.ok:
@@ -836,6 +881,7 @@ def _run_test(
                 "sensor_noise": bool(opts["sensor_noise"]),
                 "perturb_plant": bool(opts["perturb_plant"]),
                 "perturb_scale": float(opts["perturb_scale"]),
+                **{k: opts[k] for k in FAULT_OPTIONS if opts[k] is not None},
             },
         )
     )
@@ -892,6 +938,10 @@ def _run_test(
                     p.qrange,
                     rig.ring,
                     rig.ring_index,
+                    rig.mring,
+                    rig.mring_index,
+                    rig.fault,
+                    rig.raw,
                     meas,
                     cmdv,
                     uv,
@@ -953,6 +1003,10 @@ def _run_test(
                     p.qrange,
                     rig.ring,
                     rig.ring_index,
+                    rig.mring,
+                    rig.mring_index,
+                    rig.fault,
+                    rig.raw,
                     meas,
                     cmdv,
                     uv,
@@ -1053,6 +1107,90 @@ def _run_test(
     if hasattr(rig, "max_abs_command"):
         timing["max_abs_command"] = float(rig.max_abs_command)
     return TestResult(status, reason, ch, metrics, tracking, timing, events, gate)
+
+
+def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> Pretest:
+    """Run the candidate's pre-test on the same rig with the same options (gate off).
+
+    options pretest_s of the record around its peak at pretest_fraction of the scale
+    (`stability.pretest_record`; defaults PRETEST_S, PRETEST_FRACTION): the gate then sees the loop it guards, the candidate's control,
+    the current path and any link delay included. Its verdict is `rtho.validity`'s with one
+    substitution: the delay check uses the delay fitted on the tracking channels
+    (`tracking.fitted_delay_ms`), because J1's correlation peak is flat on a short excerpt of slow
+    motion (case 2 nominal: J1 23 ms on the excerpt, 0.3 ms on the whole record, fitted 0.3 ms).
+    """
+    from rtho.validity import Check
+
+    opts = {**DEFAULT_OPTIONS, **(request.options or {})}
+    duration, fraction = float(opts["pretest_s"]), float(opts["pretest_fraction"])
+    if not (math.isfinite(duration) and duration >= 1.0):
+        raise ValueError(f"options.pretest_s must be >= 1 s, got {duration}")
+    if not (math.isfinite(fraction) and 0.0 < fraction <= 1.0):
+        raise ValueError(f"options.pretest_fraction must be in (0, 1], got {fraction}")
+    pre = run_test(
+        replace(
+            request,
+            record=pretest_record(request.record, duration),
+            scale=fraction * float(request.scale),
+            identification=identification,
+            options={**(request.options or {}), "gate": False, "reference": False},
+        ),
+        rig=rig,
+    )
+    acceptance = _acceptance(request)
+    verdict = assess_result(pre, request.case, rig, acceptance)
+    failed = [c for c in verdict.failed if c.check != "J1"]
+    ch = pre.channels
+    delay = math.nan
+    if ch.n_samples:
+        delay = fitted_delay_ms(ch["target_disp"], ch["measured_disp"], ch.dt)
+    if not abs(delay) <= acceptance.j1_max_ms:
+        failed.append(
+            Check(
+                check="J1",
+                value=delay if math.isfinite(delay) else None,
+                limit=acceptance.j1_max_ms,
+                unit="ms",
+                message=f"J1: loop delay {delay:.3g} ms (fitted on the tracking channels) over "
+                f"its limit {acceptance.j1_max_ms:g} ms",
+            )
+        )
+    return Pretest(
+        pre.status,
+        pre.reason,
+        delay,
+        not failed,
+        tuple(c.model_dump() for c in failed),
+        duration,
+        fraction,
+    )
+
+
+def _acceptance(request: TestRequest) -> Any:
+    """The study's acceptance limits (options["acceptance"], a spec `acceptance` dict) or the
+    literature defaults of `rtho.validity.Acceptance`."""
+    from rtho.validity import Acceptance
+
+    return Acceptance.model_validate((request.options or {}).get("acceptance") or {})
+
+
+def assess_result(result: TestResult, case: str, rig: Rig, acceptance: Any = None) -> Any:
+    """`rtho.validity.assess_test` of a test this process ran on `rig` (a Verdict)."""
+    from rtho.validity import Expectation, assess_test
+
+    steps = int(result.timing.get("steps", result.channels.n_samples))
+    expected = Expectation(
+        case=case,
+        rig_kind=rig.kind,
+        mode="numerical" if rig.kind == "numerical" else "rths",
+        rate_hz=round(1.0 / result.channels.dt),
+        n_samples=result.channels.n_samples if result.status != "completed" else steps,
+        status=result.status,
+        reason=result.reason,
+        safety_events=result.safety_events,
+        limits=rig.limits,
+    )
+    return assess_test(result.channels, expected=expected, acceptance=acceptance)
 
 
 def _order(rig: Rig, expected: tuple[str, ...]) -> list[int]:

@@ -74,6 +74,27 @@ def tracking_delay_ms(
     return (lag if signed else max(lag, 0.0)) * dt * 1e3
 
 
+def fitted_delay_ms(target: np.ndarray, measured: np.ndarray, dt: float) -> float:
+    """Delay (ms) from the least-squares fit measured ≈ a·x_t + b·ẋ_t: -b/a (ours).
+
+    For x = g·sin(ω(t - τ)) this is tan(ωτ)/ω >= τ (exact as ωτ → 0, conservative above). Unlike
+    J1's correlation peak it stays sharp on a few seconds of slow motion (a 0.4-Hz isolation
+    response over a 4-s pre-test), where the correlation over 0-49 lags is flat. NaN when the
+    target does not move.
+    """
+    xt = np.asarray(target, dtype=np.float64)
+    xm = np.asarray(measured, dtype=np.float64)
+    n = min(xt.size, xm.size)
+    if n < 3 or not (np.all(np.isfinite(xt[:n])) and np.all(np.isfinite(xm[:n]))):
+        return math.nan
+    v = np.gradient(xt[:n], dt)
+    basis = np.column_stack([xt[:n], v])
+    if not np.any(basis):
+        return math.nan
+    (a, b), *_ = np.linalg.lstsq(basis, xm[:n], rcond=None)
+    return float(-b / a * 1e3) if a > 0.0 else math.inf
+
+
 def tracking_criteria(
     target: np.ndarray, measured: np.ndarray, dt: float, reference: np.ndarray | None = None
 ) -> dict[str, float]:
@@ -92,6 +113,49 @@ def tracking_criteria(
     if reference is not None:
         out["J4_pct"], out["J5_pct"] = _errors(xm, reference)
     return {k: float(v) for k, v in out.items()}
+
+
+ENERGY_BAND_HZ = 20.0  # seed study: measured responses are judged below 20 Hz
+
+
+def _boxcar(x: np.ndarray, width: int) -> np.ndarray:
+    """Moving average over `width` samples ("valid" part: n - width + 1 values)."""
+    c = np.concatenate(([0.0], np.cumsum(x)))
+    return (c[width:] - c[:-width]) / width
+
+
+def interface_energy_error_pct(
+    target: np.ndarray, measured: np.ndarray, force: np.ndarray, dt: float
+) -> float:
+    """Energy error of the interface (%): the work the interface force does on the tracking
+    error, |Σ f·Δ(x_m − x_t)|, over the work it does on the target, Σ |f·Δx_t|.
+
+    The tracking-error energy of Mosqueda, Stojadinovic & Mahin, "Real-time error monitoring
+    for hybrid simulation" (J. Struct. Eng. 133(8), 2007; recalled, not in the reference
+    files): a lagging transfer system feeds energy into the numerical side through the
+    interface force (the negative damping of rths_anchors §4), which J2 alone does not weigh.
+    The signals are first averaged over 1/20 s (a boxcar whose first null is at the seed's
+    20-Hz band; ours), so the case-2 actuator's 28-Hz stick-slip against the damper, which
+    moves the peaks by < 1 %, does not count as energy error (13 % unsmoothed on the nominal
+    rig, 0.3-0.9 % smoothed; 3.6-4.8 % with 20 ms of extra link delay). NaN when the target
+    does no work.
+    """
+    xt = np.asarray(target, dtype=np.float64)
+    xm = np.asarray(measured, dtype=np.float64)
+    f = np.asarray(force, dtype=np.float64)
+    n = min(xt.size, xm.size, f.size)
+    width = max(1, round(1.0 / (ENERGY_BAND_HZ * dt)))
+    if n < width + 2:
+        return math.nan
+    # the increments of a boxcar average are (x[k + w] - x[k]) / w: no smoothed copy needed
+    dt_target = (xt[width:n] - xt[: n - width]) / width
+    d_error = (xm[width:n] - xm[: n - width]) / width - dt_target
+    sf = _boxcar(f[:n], width)
+    fm = 0.5 * (sf[1:] + sf[:-1])  # the force over each step (trapezoidal work)
+    work = float(np.sum(np.abs(fm * dt_target)))
+    if not work > 0.0:
+        return math.nan
+    return 100.0 * abs(float(np.dot(fm, d_error))) / work
 
 
 def _errors(measured: np.ndarray, reference: np.ndarray) -> tuple[float, float]:

@@ -14,7 +14,7 @@ from rtho.optimizers.base import Evaluation, better
 from rtho.spec import StudySpec, seeded_spec
 from server.api.deps import DbId, Operator, State, Viewer, field_error, validation_error
 from server.engine import decode_json
-from server.models import Candidate, Record, Result, Study, TestJob
+from server.models import Candidate, InvalidResult, Record, Result, Study, TestJob
 
 router = APIRouter(prefix="/api/studies", tags=["studies"])
 
@@ -34,6 +34,20 @@ def _progress(session: Session, study: Study) -> dict[str, int]:
     return {"done": int(done), "total": int(study.tests_total)}
 
 
+def _attention(session: Session, study: Study) -> str | None:
+    """Why a needs_attention study waits: its latest invalid upload's test and reason."""
+    if study.status != "needs_attention":
+        return None
+    row = session.execute(
+        select(InvalidResult.test_id, InvalidResult.reason)
+        .join(TestJob, TestJob.id == InvalidResult.test_id)
+        .where(TestJob.study_id == study.id)
+        .order_by(InvalidResult.id.desc())
+        .limit(1)
+    ).first()
+    return f"test {row.test_id} failed acceptance again: {row.reason}" if row else None
+
+
 def study_summary(session: Session, study: Study) -> dict[str, Any]:
     """The list form of a study."""
     return {
@@ -48,6 +62,7 @@ def study_summary(session: Session, study: Study) -> dict[str, Any]:
         "progress": _progress(session, study),
         "best": study.best,
         "stop_reason": study.stop_reason,
+        "attention": _attention(session, study),
         "created_at": study.created_at.isoformat(),
         "updated_at": study.updated_at.isoformat(),
     }
@@ -168,6 +183,7 @@ def tests(study_id: DbId, _: Viewer, state: State) -> list[dict[str, Any]]:
             .where(TestJob.study_id == study_id)
             .order_by(TestJob.id)
         ).all()
+        invalid = latest_invalid(session, study_id)
         return [
             {
                 "id": t.id,
@@ -185,9 +201,39 @@ def tests(study_id: DbId, _: Viewer, state: State) -> list[dict[str, Any]]:
                 "fail_reason": t.fail_reason,
                 "result_status": r.status if r else None,
                 "metrics": r.metrics if r else None,
+                **verdict_of(r, invalid.get(t.id)),
             }
             for t, r in rows
         ]
+
+
+def latest_invalid(session: Session, study_id: int) -> dict[int, tuple[int, InvalidResult]]:
+    """test id -> (how many invalid uploads it had, the latest one), for a study."""
+    rows = session.execute(
+        select(InvalidResult)
+        .join(TestJob, TestJob.id == InvalidResult.test_id)
+        .where(TestJob.study_id == study_id)
+        .order_by(InvalidResult.id)
+    ).scalars()
+    out: dict[int, tuple[int, InvalidResult]] = {}
+    for row in rows:
+        out[row.test_id] = (out.get(row.test_id, (0, row))[0] + 1, row)
+    return out
+
+
+def verdict_of(result: Result | None, invalid: tuple[int, InvalidResult] | None) -> dict[str, Any]:
+    """`valid` and `failed` of a test: its accepted result's verdict, else its latest invalid
+    upload's (None while nothing was uploaded); `invalid_uploads` counts the refused ones."""
+    count = invalid[0] if invalid else 0
+    if result is not None:
+        return {
+            "valid": bool(result.valid),
+            "failed": result.failed or [],
+            "invalid_uploads": count,
+        }
+    if invalid is not None:
+        return {"valid": False, "failed": invalid[1].failed, "invalid_uploads": count}
+    return {"valid": None, "failed": [], "invalid_uploads": 0}
 
 
 @router.get("/{study_id}/history")
@@ -239,6 +285,22 @@ def _report_input(state: Any, study_id: int) -> dict[str, Any]:
         study = _study(session, study_id)
         name, mode, best = study.name, study.mode, study.best
         n_tests = _progress(session, study)["done"]
+        invalid = session.execute(
+            select(InvalidResult, TestJob.generation, TestJob.candidate_index)
+            .join(TestJob, TestJob.id == InvalidResult.test_id)
+            .where(TestJob.study_id == study_id)
+            .order_by(InvalidResult.id)
+        ).all()
+        invalid_tests = [
+            {
+                "test_id": row.test_id,
+                "generation": gen,
+                "candidate_index": cand,
+                "attempt": row.attempt,
+                "reason": row.reason,
+            }
+            for row, gen, cand in invalid
+        ]
     if not best:
         raise HTTPException(409, f"study {study_id} has no scored design yet")
     generations = history(study_id, None, state)  # type: ignore[arg-type]
@@ -256,6 +318,7 @@ def _report_input(state: Any, study_id: int) -> dict[str, Any]:
         "best": best,
         "history": rows,
         "n_tests": n_tests,
+        "invalid_tests": invalid_tests,
     }
 
 
@@ -293,6 +356,14 @@ def pause(
 def resume(study_id: DbId, _: Operator, state: State) -> dict[str, Any]:
     """Continue a paused study exactly where its optimizer stood."""
     state.engine.resume(study_id)
+    return get_study(study_id, _, state)
+
+
+@router.post("/{study_id}/skip")
+def skip(study_id: DbId, _: Operator, state: State) -> dict[str, Any]:
+    """needs_attention → running, giving up the candidate that failed acceptance twice (its
+    tests fail with the reason; it is scored infeasible). 409 in any other state."""
+    state.engine.skip(study_id)
     return get_study(study_id, _, state)
 
 

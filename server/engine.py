@@ -155,6 +155,11 @@ _UPLOAD_CHECK = (
     )
     .where(_TESTS.c.id == bindparam("tid"))
 )
+_INVALID_OF_LEASE = (
+    select(InvalidResult.id)
+    .where(InvalidResult.test_id == bindparam("tid"), InvalidResult.lease_token == bindparam("tok"))
+    .limit(1)
+)
 #: most channels a test's file may hold, for the decoding bound (our choice: case 2 logs 22)
 MAX_CHANNELS = 64
 #: slack of that bound: samples beyond the record's duration, and bytes of meta and headers
@@ -1130,7 +1135,13 @@ class Engine:
                 ):
                     raise queue.LeaseError(f"test {test_id} already has a result (another lease)")
             else:
-                queue.check_lease(row, lease_token, allow_requeued=True)
+                try:
+                    queue.check_lease(row, lease_token, allow_requeued=True)
+                except queue.LeaseError:
+                    # a repeat of an upload judged invalid: `_reject` answers it the same 422
+                    seen = {"tid": test_id, "tok": lease_token}
+                    if conn.execute(_INVALID_OF_LEASE, seen).first() is None:
+                        raise
             rate_hz = self._job_fields(conn, row.study_id)["rate_hz"]
         record = self.record_samples(row.record_id)
         samples = math.ceil((record.header["n_samples"] * record.dt + SAMPLE_MARGIN_S) * rate_hz)

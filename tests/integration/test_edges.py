@@ -24,6 +24,7 @@ import httpx
 import numpy as np
 import pytest
 from sqlalchemy import create_engine, text
+from support.channels import fake_channels
 from support.live import LiveServer
 from support.specs import small_pso_spec
 from support.uploads import many_entries, zip_bomb
@@ -73,14 +74,9 @@ def _post_result(
     )
 
 
-def _channels(n: int = 64) -> Channels:
-    ch = Channels(dt=0.01)
-    t = np.arange(n) * 0.01
-    ch.add("t", t, "s")
-    ch.add("acc_base", np.sin(t), "m/s^2")
-    ch.add("acc_floor1", np.sin(2 * t), "m/s^2")
-    ch.add("disp_base", 0.001 * np.sin(t), "m")
-    return ch
+def _channels(job: Any) -> Channels:
+    """Channels the verdict accepts for `job` (a numerical case-1 test)."""
+    return fake_channels(job)
 
 
 def _test(live: LiveServer, tokens: dict[str, str], test_id: int) -> dict[str, Any]:
@@ -117,7 +113,7 @@ def test_zip_bomb_refused_before_and_without_inflating(
     assert r.status_code == 422 and "5000 entries" in r.json()["detail"], r.text
     # nothing was stored: the holder can still deliver its real result
     assert _test(live, tokens, job.test_id)["status"] == "claimed"
-    blob = _channels().to_npz_bytes(compact=True)
+    blob = _channels(job).to_npz_bytes(compact=True)
     assert agent.upload_result(job.test_id, ResultMeta(lease_token=job.lease_token), blob)
     agent.close()
 
@@ -144,7 +140,7 @@ def test_agent_is_bound_to_the_token_that_registered_it(
             thief.upload_result(
                 job.test_id,
                 ResultMeta(lease_token=job.lease_token),
-                _channels().to_npz_bytes(compact=True),
+                _channels(job).to_npz_bytes(compact=True),
             )
         assert err.value.status == 403
         assert thief.register_agent("rigB", "numerical") != agent_id  # its own name is fine
@@ -223,7 +219,7 @@ def test_restart_gives_live_leases_a_grace_period(
             out = holder.upload_result(
                 job.test_id,
                 ResultMeta(lease_token=job.lease_token),
-                _channels().to_npz_bytes(compact=True),
+                _channels(job).to_npz_bytes(compact=True),
             )
             assert out["duplicate"] is False
         assert _test(server, tokens, job.test_id)["status"] == "done"
@@ -314,7 +310,7 @@ def test_nul_nan_and_inf_are_422_naming_the_field(
     ]
     assert _locs(httpx.get(f"{url}/api/records/a%00b", headers=op)) == [["path", "record_id"]]
     _, _, job = _claim(live, tokens["agent"])
-    blob = _channels().to_npz_bytes(compact=True)
+    blob = _channels(job).to_npz_bytes(compact=True)
     sha = hashlib.sha256(blob).hexdigest()
     bad_metas = {
         '"metrics": {"peak_abs_acc": Infinity}': ["body", "meta", "metrics", "peak_abs_acc"],
@@ -385,10 +381,11 @@ def test_channel_dtypes_and_aborted_files_are_checked(
     garbage = os.urandom(4096)
     r = _post_result(live, tokens["agent"], job.test_id, {**lease, "status": "aborted"}, garbage)
     assert r.status_code == 422 and r.json()["detail"].startswith("channels:"), r.text
-    # an aborted test's partial record is kept and served in every format
-    blob = _channels(16).to_npz_bytes(compact=True)
+    # an aborted test's partial record is kept (never scored: the verdict refuses it) and served
+    # in every format
+    blob = _channels(job).to_npz_bytes(compact=True)
     r = _post_result(live, tokens["agent"], job.test_id, {**lease, "status": "aborted"}, blob)
-    assert r.status_code == 200, r.text
+    assert r.status_code == 422 and "safety" in [d["check"] for d in r.json()["detail"]], r.text
     for fmt in ("json", "csv", "npz"):
         got = httpx.get(
             f"{live.url}/api/tests/{job.test_id}/channels",

@@ -191,6 +191,12 @@ class RTHSOptions(BaseModel):
         description="multiplies the plant's relative 1-sigma perturbations (with perturb_plant)",
     )
     paced: bool = False
+    # the stability gate's pre-test (rtho.rths.stability; ours): excerpt length (8 s: about three
+    # cycles of the 0.4-Hz case-2 isolation mode) and amplitude (a low-level test, README)
+    pretest_s: float = Field(default=8.0, ge=1.0, le=60.0, description="pre-test length, s")
+    pretest_fraction: float = Field(
+        default=0.25, gt=0.0, le=1.0, description="pre-test amplitude, x the test's scale"
+    )
     # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS, ours)
     transport_delay_s: float = Field(
         default=0.0, ge=0.0, le=0.5, description="extra link delay both ways, s"

@@ -110,6 +110,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "identification_duration_s": 30.0,  # ours
     "identification_seed": 0,  # ours: the rig is identified once per process, like a lab does
     "reference": False,  # also run the numerical model and report J4-J9
+    "metrics": True,  # False: no peak metrics nor J1-J3 (the gate's pre-test judges its channels)
     "control": "clipped-optimal",  # case 2: "clipped-optimal" | "passive-off" | "passive-on"
     # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS); None: the rig's own
     "transport_delay_s": None,
@@ -584,12 +585,12 @@ _IDENT_CACHE: dict[tuple[Any, ...], dict[str, Any]] = {}
 
 
 def default_identification(rig: Rig, rate_hz: int, options: dict[str, Any]) -> dict[str, Any]:
-    """Identify `rig` once per process per (kind, rate, noise, transport delay, seed)."""
+    """Identify `rig` once per process per (kind, rate, noise, standing faults, seed)."""
     key = (
         rig.kind,
         int(rate_hz),
         bool(options.get("sensor_noise", True)),
-        float(getattr(rig, "transport_delay_s", 0.0)),
+        tuple(sorted(getattr(rig, "faults", {}).items())),
         int(options.get("identification_seed", 0)),
         float(options.get("identification_duration_s", 30.0)),
     )
@@ -1089,9 +1090,10 @@ def _run_test(
     logged = out[:, :done].astype(np.float32)
     for i, (name, unit) in enumerate(spec):
         ch.add(name, logged[i], unit)
-    metrics = test_metrics(ch) if done > 0 else {}
+    scored = bool(opts["metrics"])
+    metrics = test_metrics(ch) if done > 0 and scored else {}
     tracking: dict[str, Any] = {}
-    if "target_disp" in ch and not numerical and done > 60:
+    if "target_disp" in ch and not numerical and done > 60 and scored:
         tracking = tracking_criteria(ch["target_disp"], ch["measured_disp"], dt)
     if opts["reference"] and not numerical and done > 0:
         ref = run_test(replace(request, mode="numerical", paced=False, options={}))
@@ -1133,7 +1135,12 @@ def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> 
             record=pretest_record(request.record, duration),
             scale=fraction * float(request.scale),
             identification=identification,
-            options={**(request.options or {}), "gate": False, "reference": False},
+            options={
+                **(request.options or {}),
+                "gate": False,
+                "reference": False,
+                "metrics": False,
+            },
         ),
         rig=rig,
     )

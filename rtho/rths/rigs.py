@@ -13,20 +13,21 @@ Default limits:
   (ours, typical of a large servo-hydraulic actuator with servo-valve flow limits).
 - numerical: nothing physical moves; very loose limits (ours) so only the divergence detector acts.
 
-Config: `sensor_noise` (default True), `perturb_plant` (default False) and `transport_delay_s`
-(default 0, ours: an extra pure delay of the link, to emulate a slow controller or network), all
-three overridable per test through `RigSetup.options`.
+Config: `sensor_noise` (default True), `perturb_plant` (default False) and the fault options
+below (a rig's standing faults, e.g. an agent's `rig_config: {transport_delay_s: 0.05}` for a
+slow link), all overridable per test through `RigSetup.options`.
 
-Fault injection (the simulated rigs; per test through `RigSetup.options`, checked by
-`check_faults`, `FAULT_OPTIONS` names them):
+Fault injection (the simulated rigs; per test through `RigSetup.options` or as config, checked
+by `check_faults`, `FAULT_OPTIONS` names them):
 - `transport_delay_s` T: the command reaches the plant round(T·rate) steps late and the sensors
   come back round(T·rate) steps late (both directions of the link), so the loop sees 2T more;
 - `sensor_dropout_s` t_d: the displacement sensor (table LVDT / actuator LVDT, the tracked
   channel) freezes at its last reading before t_d for the rest of the test;
 - `gain_error` e: the plant receives (1 + e) × the displacement command (a mis-scaled servo
   or converter calibration).
-A rig's identification (`rtho.rths.identification`) prepares it without these options: a fault
-is what the test meets, not what the lab identified.
+A rig's identification (`rtho.rths.identification`) prepares it without per-test options, so it
+sees the rig's standing faults (config) but not a test's: a fault injected per test is what the
+test meets, not what the lab identified.
 """
 
 from __future__ import annotations
@@ -112,20 +113,24 @@ def sensor_faults(
 
 
 def check_faults(
-    options: dict[str, Any], default_delay_s: float = 0.0
+    options: dict[str, Any], defaults: dict[str, Any] | None = None
 ) -> tuple[float, float, float]:
-    """(transport delay s, dropout time s or inf, gain error) from options; ValueError names it."""
-    delay = options.get("transport_delay_s", default_delay_s)
-    drop = options.get("sensor_dropout_s")
-    gain = options.get("gain_error", 0.0)
+    """(transport delay s, dropout time s or inf, gain error) from options, else `defaults`
+    (a rig's own, same names); ValueError names the option."""
+    merged = {name: default for name, (default, _) in FAULT_OPTIONS.items()}
+    merged.update(defaults or {})
+    merged.update({k: options[k] for k in FAULT_OPTIONS if k in options})
+    delay = merged["transport_delay_s"]
+    drop = merged["sensor_dropout_s"]
+    gain = merged["gain_error"]
     try:
         delay, gain = float(delay), float(gain)
         drop = math.inf if drop is None else float(drop)
     except (TypeError, ValueError):
         raise ValueError(
             "transport_delay_s, sensor_dropout_s and gain_error must be numbers, got "
-            f"{options.get('transport_delay_s')!r}, {options.get('sensor_dropout_s')!r}, "
-            f"{options.get('gain_error')!r}"
+            f"{merged['transport_delay_s']!r}, {merged['sensor_dropout_s']!r}, "
+            f"{merged['gain_error']!r}"
         ) from None
     if not (math.isfinite(delay) and 0.0 <= delay <= MAX_TRANSPORT_DELAY_S):
         raise ValueError(
@@ -190,12 +195,18 @@ class _SimRigBase:
         sensor_noise: bool = True,
         perturb_plant: bool = False,
         transport_delay_s: float = 0.0,
+        sensor_dropout_s: float | None = None,
+        gain_error: float = 0.0,
     ) -> None:
-        check_faults({"transport_delay_s": transport_delay_s})
+        self.faults = {
+            "transport_delay_s": transport_delay_s,
+            "sensor_dropout_s": sensor_dropout_s,
+            "gain_error": gain_error,
+        }
+        check_faults(self.faults)
         self.limits = limits
         self.sensor_noise = bool(sensor_noise)
         self.perturb_plant = bool(perturb_plant)
-        self.transport_delay_s = float(transport_delay_s)
         self.setup: RigSetup | None = None
         self.step_index = 0
         self.max_abs_command = 0.0
@@ -232,7 +243,7 @@ class _SimRigBase:
         from rtho.spec import check_params
 
         check_params(setup.case, setup.params, require_all=False)
-        delay, drop, gain = check_faults(setup.options, self.transport_delay_s)
+        delay, drop, gain = check_faults(setup.options, self.faults)
         nd = round(delay * setup.rate_hz)
         self.ring = np.zeros((nd, n_cmd))
         self.ring_index = np.zeros(1, dtype=np.int64)

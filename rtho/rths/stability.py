@@ -51,6 +51,7 @@ import scipy.signal
 
 from rtho.ground_motions import GroundMotion
 from rtho.mr_damper import I_MAX_A, simulate_sine
+from rtho.spec import RTHSOptions
 from rtho.structures import (
     TWO_STORY_BASE_MASS_KG,
     TWO_STORY_KB_N_M,
@@ -59,8 +60,9 @@ from rtho.structures import (
 )
 
 MARGIN_FACTOR = 2.0  # ours: critical delay must be >= 2 × the expected delay
-PRETEST_S = 8.0  # ours: pre-test excerpt (s): about 3 cycles of the 0.4-Hz case-2 isolation mode
-PRETEST_FRACTION = 0.25  # ours: the pre-test's amplitude as a fraction of the test's scale
+# the pre-test's excerpt (s) and amplitude (x the test's scale): the spec's defaults (ours)
+PRETEST_S = float(RTHSOptions.model_fields["pretest_s"].default)
+PRETEST_FRACTION = float(RTHSOptions.model_fields["pretest_fraction"].default)
 PADE_ORDER = 6  # ours
 TAU_SCAN_S = np.geomspace(1e-5, 0.5, 120)  # ours: scan range for the critical delay
 

@@ -12,7 +12,8 @@ it runs each simulated RTHS test twice on the default rig:
   or failed a check.
 
 A false admit is an admitted test observed bad; a false refusal a refused test observed good
-(as a share of the tests observed good). Also reported: the model-only gate as it was before the
+(as a share of the tests observed good). It also times the gate: process CPU per nominal test
+with the gate (model + pre-test) on and off, interleaved. Also reported: the model-only gate as it was before the
 pre-test (critical delay >= 2 x the identified delay; the case-2 linearised-damper model), which
 cannot see a link delay that the identification did not.
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import statistics
 import time
 from collections import Counter
 from typing import Any
@@ -78,24 +80,49 @@ def one_point(
     details = gated.gate.get("details", {})
     crit, ident = details.get("critical_delay_ms"), details.get("identified_delay_ms")
     pre = details.get("pretest") or {}
+    refused = gated.status == "refused"
     return {
         "case": case,
         "params": params,
         "transport_delay_ms": 1e3 * delay_s,
         "compensation": compensation,
         "record": record_id,
-        "admitted": gated.status != "refused",
-        "gate_reason": gated.reason if gated.status == "refused" else gated.gate.get("reason"),
-        "pretest_delay_ms": pre.get("delay_ms"),
-        "critical_delay_ms": crit,
+        "admitted": not refused,
+        # what refused it: the critical-delay model, or the pre-test's failed checks
+        "refused_by": (["pretest"] if pre and not pre["valid"] else ["model"]) if refused else [],
+        "pretest_failed": sorted({c["check"] for c in pre.get("failed", [])}),
+        "pretest_delay_ms": _round(pre.get("delay_ms")),
+        "critical_delay_ms": _round(crit),
         "status": observed.status,
         "valid": verdict.valid and observed.status == "completed",
         "failed": sorted({c.check for c in verdict.failed}),
-        "J1_ms": observed.tracking.get("J1_ms"),
-        "J2_pct": observed.tracking.get("J2_pct"),
+        "J1_ms": _round(observed.tracking.get("J1_ms")),
+        "J2_pct": _round(observed.tracking.get("J2_pct")),
         # the gate before the pre-test: the critical-delay model against the identified delay
         "model_only_admitted": crit is None or (ident is not None and crit >= 2.0 * ident),
     }
+
+
+def _round(value: float | None) -> float | None:
+    return None if value is None else round(float(value), 3)
+
+
+def gate_cost_ms(case: str, repeats: int) -> dict[str, float]:
+    """Median process CPU ms of one nominal test with the gate (and its pre-test) on and off,
+    interleaved, seeds 0..repeats-1 (the seed optimum / c_b = 61.4, first record)."""
+    params = DESIGNS[case][2] if case == "five-story-mr" else {"cb": 61.4}
+    record = load_record(RECORDS[0])
+    cpu: dict[bool, list[float]] = {True: [], False: []}
+    for seed in range(repeats):
+        for gate in (True, False):
+            req = TestRequest(
+                case, "rths", params, record, CASES[case].default_scale, seed=seed,
+                options={"gate": gate},
+            )  # fmt: skip
+            t0 = time.process_time()
+            run_test(req)
+            cpu[gate].append(1e3 * (time.process_time() - t0))
+    return {"gate_on": statistics.median(cpu[True]), "gate_off": statistics.median(cpu[False])}
 
 
 def tally(points: list[dict[str, Any]], admitted_key: str) -> dict[str, Any]:
@@ -144,8 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     one_point(tasks[-1])
     with mp.get_context("fork").Pool(args.workers) as pool:
         points = pool.map(one_point, tasks, chunksize=4)
+    cost = {case: gate_cost_ms(case, 5 if args.quick else 15) for case in DESIGNS}
     rows: list[Row] = []
-    summary: dict[str, Any] = {}
+    summary: dict[str, Any] = {"cpu_ms_per_test": cost}
     for case in DESIGNS:
         sel = [p for p in points if p["case"] == case]
         gate, model = tally(sel, "admitted"), tally(sel, "model_only_admitted")
@@ -157,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
                 "{:.1f}", f"{gate['false_refusals']} of {gate['observed_good']}"),
             Row(f"{case}: model-only gate (before), false admits / refusals",
                 model["false_admits"], "", note=f"{model['false_refusals']} false refusals"),
+            Row(f"{case}: CPU per 53.7-s test, gate on / off", cost[case]["gate_on"], "ms",
+                fmt="{:.1f}", note=f"off {cost[case]['gate_off']:.1f} ms (median, process CPU)"),
         ]  # fmt: skip
     data = {
         "delays_s": list(DELAYS_S),

@@ -148,8 +148,10 @@ class SimTarget:
                 "perturb_scale": float(v[9]) or 1.0,  # the slot carries the scale, 0 = off
             }
             if v.size >= 13:  # fault injection (rig_agent.hardware PREPARE slots 10-12)
-                options["transport_delay_s"] = float(v[10])
-                options["gain_error"] = float(v[12])
+                # 0 (dropout -1) = none asked for this test: the target's own config stands
+                for slot, name in ((10, "transport_delay_s"), (12, "gain_error")):
+                    if v[slot] != 0.0:
+                        options[name] = float(v[slot])
                 if v[11] >= 0.0:
                     options["sensor_dropout_s"] = float(v[11])
             try:

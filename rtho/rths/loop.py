@@ -11,6 +11,12 @@ Each step k (t_k = k/rate):
  6. the command is clamped to the stroke and velocity limits; a clamp aborts the test, and the rig
     then ramps to rest (`Rig.safe_stop`) with the reason recorded.
 
+Before an RTHS test the stability gate (`rtho.rths.stability.check_stability`) decides; when
+its model admits, the candidate's pre-test (`_pretest`: a short, low-amplitude excerpt of the
+record on the same rig) runs first and the gate decides again on what it measured. The
+simulated rigs' fault injection (`rtho.rths.rigs`: link delay both ways, sensor dropout, gain
+error) runs inside the kernels below, between the command delay line and the control step.
+
 Case 1 (two-story): numerical = base isolation (m_b, c_b from the candidate, k_b); the table
 reproduces the absolute base motion x_g + x_b; the specimen's base shear -Σ m_i a_i from the floor
 accelerometers is fed back. Case 2 (five-story-mr): numerical = the isolated building; the

@@ -199,8 +199,10 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": round(time.perf_counter() - started, 1),
     }
     name = "gate_table"
-    if args.pretest_fraction != PRETEST_FRACTION:
+    if args.pretest_fraction != PRETEST_FRACTION:  # a sensitivity run: keep the disagreements
         name += f"_pretest{round(100 * args.pretest_fraction)}"
+        data["points"] = [p for p in points if p["admitted"] != p["valid"]]
+        data["points_kept"] = "only those where the gate and the observation disagree"
     title = f"Stability gate (pre-test at {args.pretest_fraction:.0%}): predicted vs observed"
     report(name, title, rows, data)
     return 0

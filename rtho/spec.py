@@ -259,6 +259,22 @@ class StudySpec(BaseModel):
             self.constraint = DriftConstraint(limit_m=info.drift_limit_m)
         return self
 
+    @model_validator(mode="after")
+    def _faults_need_a_rig(self) -> StudySpec:
+        if self.mode == "numerical":
+            o = self.options
+            for name, on in (
+                ("transport_delay_s", o.transport_delay_s != 0.0),
+                ("sensor_dropout_s", o.sensor_dropout_s is not None),
+                ("gain_error", o.gain_error != 0.0),
+            ):
+                if on:
+                    raise ValueError(
+                        f"options.{name}: fault injection needs a rig (mode rths or hardware), "
+                        "the numerical model has no link, sensor or actuator"
+                    )
+        return self
+
     @property
     def bounds(self) -> dict[str, tuple[float, float]]:
         """Design-variable bounds by name."""

@@ -179,3 +179,36 @@ def test_gate_cache_keys_on_its_inputs_only() -> None:
     # the verdict still follows the identification and the compensation flag, never the cache
     off = check_stability("two-story", {"cb": 61.4}, ident, 1024, compensation=False)
     assert off.details["expected_delay_ms"] != first.details["expected_delay_ms"]
+
+
+def test_case1_gate_uses_the_loop_delay_its_pretest_measured(record) -> None:
+    """10 ms of link delay each way, never identified: the pre-test measures ≈ 20 ms of loop
+    delay, which the critical-delay model (≈ 32 ms at c_b = 61.4) refuses with margin 2."""
+    from rtho.rths.loop import assess_result
+
+    params = {"cb": 61.4}
+    opts = {"transport_delay_s": 0.01}
+    gated = run_test(TestRequest("two-story", "rths", params, record, 0.1, options=opts))
+    assert gated.status == "refused" and "unstable" in gated.reason
+    d = gated.gate["details"]
+    assert d["delay_source"] == "loop delay measured by the pre-test"
+    assert d["identified_delay_ms"] < 2.0  # the identification never saw the link delay
+    assert d["expected_delay_ms"] == pytest.approx(20.0 + 1e3 / 1024, abs=1.5)
+    assert d["critical_delay_ms"] < 2.0 * d["expected_delay_ms"]
+    rig = make_rig("sim-shake-table")
+    ungated = run_test(
+        TestRequest("two-story", "rths", params, record, 0.1, options={**opts, "gate": False}),
+        rig=rig,
+    )
+    assert not assess_result(ungated, "two-story", rig).valid  # what the gate kept from running
+
+
+def test_spec_refuses_faults_in_numerical_mode() -> None:
+    from pydantic import ValidationError
+
+    from rtho.spec import StudySpec
+
+    with pytest.raises(ValidationError, match=r"options\.transport_delay_s"):
+        StudySpec.model_validate(
+            {"name": "x", "case": "two-story", "options": {"transport_delay_s": 0.01}}
+        )

@@ -197,15 +197,16 @@ class RTHSOptions(BaseModel):
     pretest_fraction: float = Field(
         default=0.25, gt=0.0, le=1.0, description="pre-test amplitude, x the test's scale"
     )
-    # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS, ours)
-    transport_delay_s: float = Field(
-        default=0.0, ge=0.0, le=0.5, description="extra link delay both ways, s"
+    # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS, ours); None: the
+    # rig's own (an agent's rig_config may give its rig a standing fault)
+    transport_delay_s: float | None = Field(
+        default=None, ge=0.0, le=0.5, description="extra link delay both ways, s"
     )
     sensor_dropout_s: float | None = Field(
         default=None, ge=0.0, description="the displacement sensor freezes from this time on, s"
     )
-    gain_error: float = Field(
-        default=0.0, gt=-1.0, lt=1.0, description="actuator gain x (1 + gain_error)"
+    gain_error: float | None = Field(
+        default=None, gt=-1.0, lt=1.0, description="actuator gain x (1 + gain_error)"
     )
 
     @field_validator("transport_delay_s", "sensor_dropout_s", "gain_error")
@@ -262,13 +263,14 @@ class StudySpec(BaseModel):
     @model_validator(mode="after")
     def _faults_need_a_rig(self) -> StudySpec:
         if self.mode == "numerical":
-            o = self.options
-            for name, on in (
-                ("transport_delay_s", o.transport_delay_s != 0.0),
-                ("sensor_dropout_s", o.sensor_dropout_s is not None),
-                ("gain_error", o.gain_error != 0.0),
-            ):
-                if on:
+            # the values that inject nothing (a dropout at 0 s freezes the sensor from the start)
+            idle = {
+                "transport_delay_s": (None, 0.0),
+                "sensor_dropout_s": (None,),
+                "gain_error": (None, 0.0),
+            }
+            for name, off in idle.items():
+                if getattr(self.options, name) not in off:
                     raise ValueError(
                         f"options.{name}: fault injection needs a rig (mode rths or hardware), "
                         "the numerical model has no link, sensor or actuator"

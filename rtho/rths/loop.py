@@ -121,7 +121,7 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS); None: the rig's own
     "transport_delay_s": None,
     "sensor_dropout_s": None,
-    "gain_error": 0.0,
+    "gain_error": None,
 }
 # Online divergence limits (ours): tracking error and numerical drift, per case.
 DIVERGENCE_LIMITS = {"two-story": (0.02, 0.10), "five-story-mr": (0.05, 0.30)}

@@ -155,6 +155,24 @@ def test_spec_fault_options_reach_the_test(record: GroundMotion) -> None:
     assert res.tracking["J2_pct"] > 10.0
 
 
+def test_a_rigs_standing_fault_survives_a_spec_that_sets_none(record: GroundMotion) -> None:
+    """An agent's rig_config {transport_delay_s: 0.01} holds unless the study asks otherwise."""
+    opts = {**RTHSOptions().model_dump(), "compensation": False, "gate": False}
+    params, scale = CASE_PARAMS["two-story"]
+    slow = make_rig("sim-shake-table", transport_delay_s=0.01)
+    res = run_test(TestRequest("two-story", "rths", params, record, scale, options=opts), rig=slow)
+    fast = run_test(TestRequest("two-story", "rths", params, record, scale, options=opts))
+    # uncompensated: the table's own ≈ 4.7 ms, plus 2 x 10 ms of link on the slow rig
+    assert res.tracking["J1_ms"] - fast.tracking["J1_ms"] == pytest.approx(20.0, abs=1.5)
+    asked = run_test(
+        TestRequest(
+            "two-story", "rths", params, record, scale, options={**opts, "transport_delay_s": 0.0}
+        ),
+        rig=slow,
+    )
+    assert asked.tracking["J1_ms"] == pytest.approx(fast.tracking["J1_ms"], abs=0.5)
+
+
 def test_simulate_rig_option_prints_the_verdict() -> None:
     args = [
         "simulate", "--case", "five-story-mr", "--record", "LA02-standin", "--scale", "0.2",

@@ -191,15 +191,22 @@ class RTHSOptions(BaseModel):
         description="multiplies the plant's relative 1-sigma perturbations (with perturb_plant)",
     )
     paced: bool = False
-    # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS, ours)
-    transport_delay_s: float = Field(
-        default=0.0, ge=0.0, le=0.5, description="extra link delay both ways, s"
+    # the stability gate's pre-test (rtho.rths.stability; ours): excerpt length (8 s: about three
+    # cycles of the 0.4-Hz case-2 isolation mode) and amplitude (a low-level test, README)
+    pretest_s: float = Field(default=8.0, ge=1.0, le=60.0, description="pre-test length, s")
+    pretest_fraction: float = Field(
+        default=0.25, gt=0.0, le=1.0, description="pre-test amplitude, x the test's scale"
+    )
+    # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS, ours); None: the
+    # rig's own (an agent's rig_config may give its rig a standing fault)
+    transport_delay_s: float | None = Field(
+        default=None, ge=0.0, le=0.5, description="extra link delay both ways, s"
     )
     sensor_dropout_s: float | None = Field(
         default=None, ge=0.0, description="the displacement sensor freezes from this time on, s"
     )
-    gain_error: float = Field(
-        default=0.0, gt=-1.0, lt=1.0, description="actuator gain x (1 + gain_error)"
+    gain_error: float | None = Field(
+        default=None, gt=-1.0, lt=1.0, description="actuator gain x (1 + gain_error)"
     )
 
     @field_validator("transport_delay_s", "sensor_dropout_s", "gain_error")
@@ -251,6 +258,23 @@ class StudySpec(BaseModel):
             raise ValueError("records: at least one record is needed")
         if self.constraint is None:
             self.constraint = DriftConstraint(limit_m=info.drift_limit_m)
+        return self
+
+    @model_validator(mode="after")
+    def _faults_need_a_rig(self) -> StudySpec:
+        if self.mode == "numerical":
+            # the values that inject nothing (a dropout at 0 s freezes the sensor from the start)
+            idle = {
+                "transport_delay_s": (None, 0.0),
+                "sensor_dropout_s": (None,),
+                "gain_error": (None, 0.0),
+            }
+            for name, off in idle.items():
+                if getattr(self.options, name) not in off:
+                    raise ValueError(
+                        f"options.{name}: fault injection needs a rig (mode rths or hardware), "
+                        "the numerical model has no link, sensor or actuator"
+                    )
         return self
 
     @property

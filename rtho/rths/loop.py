@@ -11,6 +11,12 @@ Each step k (t_k = k/rate):
  6. the command is clamped to the stroke and velocity limits; a clamp aborts the test, and the rig
     then ramps to rest (`Rig.safe_stop`) with the reason recorded.
 
+Before an RTHS test the stability gate (`rtho.rths.stability.check_stability`) decides; when
+its model admits, the candidate's pre-test (`_pretest`: a short, low-amplitude excerpt of the
+record on the same rig) runs first and the gate decides again on what it measured. The
+simulated rigs' fault injection (`rtho.rths.rigs`: link delay both ways, sensor dropout, gain
+error) runs inside the kernels below, between the command delay line and the control step.
+
 Case 1 (two-story): numerical = base isolation (m_b, c_b from the candidate, k_b); the table
 reproduces the absolute base motion x_g + x_b; the specimen's base shear -Σ m_i a_i from the floor
 accelerometers is fed back. Case 2 (five-story-mr): numerical = the isolated building; the
@@ -110,11 +116,12 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "identification_duration_s": 30.0,  # ours
     "identification_seed": 0,  # ours: the rig is identified once per process, like a lab does
     "reference": False,  # also run the numerical model and report J4-J9
+    "metrics": True,  # False: no peak metrics nor J1-J3 (the gate's pre-test judges its channels)
     "control": "clipped-optimal",  # case 2: "clipped-optimal" | "passive-off" | "passive-on"
     # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS); None: the rig's own
     "transport_delay_s": None,
     "sensor_dropout_s": None,
-    "gain_error": 0.0,
+    "gain_error": None,
 }
 # Online divergence limits (ours): tracking error and numerical drift, per case.
 DIVERGENCE_LIMITS = {"two-story": (0.02, 0.10), "five-story-mr": (0.05, 0.30)}
@@ -584,12 +591,12 @@ _IDENT_CACHE: dict[tuple[Any, ...], dict[str, Any]] = {}
 
 
 def default_identification(rig: Rig, rate_hz: int, options: dict[str, Any]) -> dict[str, Any]:
-    """Identify `rig` once per process per (kind, rate, noise, transport delay, seed)."""
+    """Identify `rig` once per process per (kind, rate, noise, standing faults, seed)."""
     key = (
         rig.kind,
         int(rate_hz),
         bool(options.get("sensor_noise", True)),
-        float(getattr(rig, "transport_delay_s", 0.0)),
+        tuple(sorted(getattr(rig, "faults", {}).items())),
         int(options.get("identification_seed", 0)),
         float(options.get("identification_duration_s", 30.0)),
     )
@@ -1089,9 +1096,10 @@ def _run_test(
     logged = out[:, :done].astype(np.float32)
     for i, (name, unit) in enumerate(spec):
         ch.add(name, logged[i], unit)
-    metrics = test_metrics(ch) if done > 0 else {}
+    scored = bool(opts["metrics"])
+    metrics = test_metrics(ch) if done > 0 and scored else {}
     tracking: dict[str, Any] = {}
-    if "target_disp" in ch and not numerical and done > 60:
+    if "target_disp" in ch and not numerical and done > 60 and scored:
         tracking = tracking_criteria(ch["target_disp"], ch["measured_disp"], dt)
     if opts["reference"] and not numerical and done > 0:
         ref = run_test(replace(request, mode="numerical", paced=False, options={}))
@@ -1133,7 +1141,12 @@ def _pretest(request: TestRequest, rig: Rig, identification: dict[str, Any]) -> 
             record=pretest_record(request.record, duration),
             scale=fraction * float(request.scale),
             identification=identification,
-            options={**(request.options or {}), "gate": False, "reference": False},
+            options={
+                **(request.options or {}),
+                "gate": False,
+                "reference": False,
+                "metrics": False,
+            },
         ),
         rig=rig,
     )

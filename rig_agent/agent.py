@@ -9,6 +9,9 @@ One `Agent` drives one rig (simulated plant, numerical model or a hardware targe
 4. prepare it: the record is in the job; the plant identification is the server's latest for the
    rig kind, or is measured on the rig (`rtho.rths.identification.identify`) and uploaded;
 5. run it with `rtho.rths.loop.run_test` in the main thread (the stability gate runs inside);
+   with `--realtime` a paced test's loop runs in `rig_agent.realtime.realtime_thread`
+   (SCHED_FIFO, pinned, memory locked) on this thread only, and the agent refuses to start
+   where that is not permitted (unless best-effort);
 6. put the result in the outbox, upload it, delete it once the server acknowledged it.
    The upload of the outbox's last result also asks for the next test (`claim_next`), so one
    round trip delivers a result and claims the next job; when its answer holds no job (none
@@ -52,6 +55,7 @@ import numpy as np
 
 from rig_agent.config import AgentConfig
 from rig_agent.outbox import Outbox, OutboxEntry
+from rig_agent.realtime import RealtimeRefused, check, pacing_for
 from rig_agent.state import AgentState, AgentStateMachine
 from rtho.ground_motions import GroundMotion
 from rtho.rths.loop import DEFAULT_OPTIONS, TestRequest, default_identification, run_test
@@ -359,6 +363,7 @@ class Agent:
         self._ctx = log_context
         self._rig_factory = rig_factory
         self.machine = AgentStateMachine(logging.getLogger("rig_agent.state"))
+        self.pacing = pacing_for(config.realtime)  # the paced loop's (real-time) environment
         self.outbox = Outbox(config.data_dir / "outbox")
         self.client = self._new_client()
         self.agent_id: int | None = None
@@ -691,7 +696,9 @@ class Agent:
             self.machine.set(S.RUNNING, f"test {job.test_id}")
             started = time.monotonic()
             try:
-                result = run_test(request, rig=self.rig, should_stop=self.stop_test.is_set)
+                result = run_test(
+                    request, rig=self.rig, should_stop=self.stop_test.is_set, pacing=self.pacing
+                )
             except Exception as exc:
                 self.log.error(
                     "test %s failed in the loop: %s: %s", job.test_id, type(exc).__name__, exc
@@ -752,6 +759,16 @@ class Agent:
     def run(self) -> int:
         """Run until shutdown / max tests / idle timeout; returns the process exit status."""
         m = self.machine
+        if self.config.realtime is not None:
+            try:
+                for problem in check(self.config.realtime):
+                    self.log.warning("realtime best-effort, not applied: %s", problem)
+            except RealtimeRefused as exc:
+                self.log.error("%s", exc)
+                m.set(S.STOPPING, "realtime refused")
+                m.set(S.STOPPED)
+                return EXIT_FATAL
+            self.log.info("paced tests run real-time: %s", self.config.realtime.to_dict())
         try:
             self.rig = self.build_rig()
         except Exception as exc:

@@ -2,6 +2,7 @@
 
     rtho agent --server http://rtho.lab:8000 --token $RTHO_TOKEN --rig sim-shake-table
     rtho agent --rig shake-table --target 192.168.10.20:25000 --config table-1.yaml
+    rtho agent --rig shake-table --target 192.168.10.20:25000 --config table-1.yaml --realtime
     rtho agent --list-rigs            # or: rtho agent --rig
 
 The agent registers with the server, then pulls one test at a time for its rig kind, runs it in
@@ -130,6 +131,28 @@ def print_rig_kinds() -> None:
     help="Pace the loop to the wall clock (real time) or run as fast as possible "
     "[default: paced for hardware kinds, else what the study asks for].",
 )
+@click.option(
+    "--realtime",
+    type=click.Choice(["on", "best-effort", "off"]),
+    is_flag=False,
+    flag_value="on",
+    default=None,
+    help="Paced tests: SCHED_FIFO for the loop thread, pinned to a CPU, memory locked, gc "
+    "frozen; refuses to start where not permitted, unless --realtime=best-effort "
+    "[default: the config's realtime:, else off].",
+)
+@click.option(
+    "--realtime-priority",
+    type=int,
+    metavar="N",
+    help="SCHED_FIFO priority of the loop thread (1-99) [default: 80].",
+)
+@click.option(
+    "--realtime-cpu",
+    type=click.IntRange(min=0),
+    metavar="CPU",
+    help="CPU the loop thread is pinned to [default: the last one].",
+)
 @click.option("--once", is_flag=True, help="Run one test, then exit.")
 @click.option("--max-tests", type=click.IntRange(min=1), metavar="N", help="Exit after N tests.")
 @click.option(
@@ -152,6 +175,9 @@ def agent(
     velocity_m_s: float | None,
     force_n: float | None,
     paced: bool | None,
+    realtime: str | None,
+    realtime_priority: int | None,
+    realtime_cpu: int | None,
     once: bool,
     max_tests: int | None,
     exit_when_idle: float | None,
@@ -181,6 +207,9 @@ def agent(
             paced=paced,
             limits={"stroke_m": stroke_m, "velocity_m_s": velocity_m_s, "force_n": force_n},
             known_kinds=tuple(rig_kinds()),
+            realtime=realtime,
+            realtime_priority=realtime_priority,
+            realtime_cpu=realtime_cpu,
         )
     except ConfigError as exc:
         raise click.UsageError(str(exc)) from exc

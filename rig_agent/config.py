@@ -15,6 +15,7 @@ A rig config file describes one rig next to its controller, for example::
       step_timeout_s: 0.002          # default 2 × step period
       max_consecutive_losses: 3
     rig_config: {}                   # extra keyword arguments of rtho.rths.rigs.make_rig
+    realtime: {mode: on, priority: 80, cpu: 1}   # or on / best-effort / off (rig_agent.realtime)
     data_dir: /var/lib/rtho-agent/table-1
 
 The token comes from ``--token`` or the ``RTHO_TOKEN`` environment variable (a file may carry it,
@@ -34,6 +35,7 @@ from typing import Any
 
 import yaml
 
+from rig_agent.realtime import RealtimeSettings, parse_realtime
 from rtho.rths.rig import ActuatorLimits
 
 HARDWARE_KINDS = ("shake-table", "actuator-mr")
@@ -55,6 +57,7 @@ FILE_KEYS = {
     "rig_config",
     "paced",
     "heartbeat_s",
+    "realtime",
 }
 
 
@@ -77,6 +80,7 @@ class AgentConfig:
     udp: dict[str, Any] = field(default_factory=dict)
     rig_config: dict[str, Any] = field(default_factory=dict)
     heartbeat_s: float | None = None
+    realtime: RealtimeSettings | None = None
 
     @property
     def hardware(self) -> bool:
@@ -100,6 +104,8 @@ class AgentConfig:
             }
         if self.target is not None:
             caps["target"] = f"{self.target[0]}:{self.target[1]}"
+        if self.realtime is not None:
+            caps["realtime"] = self.realtime.to_dict()
         return caps
 
 
@@ -180,6 +186,9 @@ def build_config(
     paced: bool | None = None,
     limits: dict[str, float | None] | None = None,
     known_kinds: tuple[str, ...] | None = None,
+    realtime: str | None = None,
+    realtime_priority: int | None = None,
+    realtime_cpu: int | None = None,
 ) -> AgentConfig:
     """Merge CLI values (not None) over the file over defaults and validate everything."""
     from rig_agent.hardware import parse_target
@@ -249,6 +258,7 @@ def build_config(
     hb = file_data.get("heartbeat_s")
     if hb is not None and not (isinstance(hb, int | float) and hb > 0):
         raise ConfigError(f"{where}heartbeat_s must be a number of seconds > 0")
+    rt = _realtime(file_data.get("realtime"), where, realtime, realtime_priority, realtime_cpu)
     dd = pick(data_dir, "data_dir")
     return AgentConfig(
         server=str(server_url).rstrip("/"),
@@ -262,4 +272,30 @@ def build_config(
         udp=dict(udp),
         rig_config=dict(rig_config),
         heartbeat_s=float(hb) if hb is not None else None,
+        realtime=rt,
     )
+
+
+def _realtime(
+    from_file: Any, where: str, mode: str | None, priority: int | None, cpu: int | None
+) -> RealtimeSettings | None:
+    """`realtime:` of the file, with --realtime / --realtime-priority / --realtime-cpu over it."""
+    try:
+        rt = parse_realtime(from_file, where)
+        if mode is not None:
+            base = {"mode": mode} if rt is None else {**rt.to_dict(), "mode": mode}
+            rt = parse_realtime(base, "--realtime: ")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    if rt is None:
+        if priority is not None or cpu is not None:
+            raise ConfigError("--realtime-priority / --realtime-cpu need --realtime")
+        return None
+    try:
+        return RealtimeSettings(
+            mode=rt.mode,
+            priority=rt.priority if priority is None else priority,
+            cpu=rt.cpu if cpu is None else cpu,
+        )
+    except ValueError as exc:
+        raise ConfigError(f"--realtime: {exc}") from exc

@@ -20,7 +20,8 @@ clipped-optimal control switches the current; the load cell force is fed back.
 Simulated rigs run the whole test inside compiled kernels (`*_advance(k0, k1, ...)`): unpaced
 calls them on 0.05-s chunks when a should_stop or progress callback polls (once for the whole
 record otherwise), paced calls them one step at a time against absolute
-time.perf_counter deadlines (gc disabled meanwhile), so both modes run the same code and give
+time.perf_counter deadlines (`rtho.rths.pacing`: sleep to 200 µs before each, then spin; gc
+frozen and disabled meanwhile), so both modes run the same code and give
 bit-identical channels. Other rigs (hardware adapters) go through `Rig.exchange` each step with
 the same compiled controller step. The numerical rig runs case 1 as the exact (ZOH) linear model
 and case 2 through the same controller with an ideal transfer system.
@@ -38,7 +39,6 @@ processed record) are cached per process.
 from __future__ import annotations
 
 import functools
-import gc
 import math
 import time
 from collections.abc import Callable
@@ -57,6 +57,7 @@ from rtho.mr_damper import I_MAX_A
 from rtho.objectives import test_metrics
 from rtho.rths.compensation import Compensator, compensate
 from rtho.rths.identification import identify
+from rtho.rths.pacing import Pacing, run_paced
 from rtho.rths.plants import actuator_exchange, ideal_mr_exchange, table_exchange
 from rtho.rths.rig import Rig, RigSetup
 from rtho.rths.rigs import NumericalRig, SimActuatorMR, SimShakeTable, delay_line, make_rig
@@ -678,8 +679,11 @@ def _drive(
     paced: bool,
     should_stop: Callable[[], bool] | None,
     progress: Callable[[float], None] | None,
-) -> tuple[int, int, bool, np.ndarray | None, float]:
-    """Run advance over 0..n; returns (steps done, abort code, interrupted, lateness, wall s)."""
+    pacing: Pacing | None = None,
+    buffers: tuple[np.ndarray, ...] = (),
+) -> tuple[int, int, bool, np.ndarray | None, float, dict[str, Any]]:
+    """Run advance over 0..n; returns (steps done, abort code, interrupted, lateness, wall s,
+    what `pacing.environment` applied); paced runs go through `rtho.rths.pacing.run_paced`."""
     chunk = max(1, round(POLL_S / dt))
     t_start = time.perf_counter()
     if not paced:
@@ -692,40 +696,22 @@ def _drive(
             k1 = min(n, k + chunk)
             code = advance(k, k1)
             if code:
-                return -1, code, False, None, time.perf_counter() - t_start
+                return -1, code, False, None, time.perf_counter() - t_start, {}
             k = k1
             if progress is not None:
                 progress(k / n)
             if k < n and should_stop is not None and should_stop():
-                return k, 0, True, None, time.perf_counter() - t_start
-        return n, 0, False, None, time.perf_counter() - t_start
-    late = np.zeros(n)
-    gc_was = gc.isenabled()
-    gc.disable()
-    try:
-        t0 = time.perf_counter() + 0.01
-        for k in range(n):
-            deadline = t0 + k * dt
-            while True:
-                now = time.perf_counter()
-                rest = deadline - now
-                if rest <= 0.0:
-                    break
-                if rest > 0.002:
-                    time.sleep(rest - 0.0015)
-            late[k] = time.perf_counter() - deadline
-            code = advance(k, k + 1)
-            if code:
-                return -1, code, False, late[: k + 1], time.perf_counter() - t_start
-            if (k + 1) % chunk == 0:
-                if progress is not None:
-                    progress((k + 1) / n)
-                if k + 1 < n and should_stop is not None and should_stop():
-                    return k + 1, 0, True, late[: k + 1], time.perf_counter() - t_start
-    finally:
-        if gc_was:
-            gc.enable()
-    return n, 0, False, late, time.perf_counter() - t_start
+                return k, 0, True, None, time.perf_counter() - t_start, {}
+        return n, 0, False, None, time.perf_counter() - t_start, {}
+    run = run_paced(advance, n, dt, chunk, should_stop, progress, pacing, buffers)
+    return (
+        run.done,
+        run.code,
+        run.interrupted,
+        run.lateness_s,
+        time.perf_counter() - t_start,
+        run.realtime,
+    )
 
 
 def _generic_advance(
@@ -752,15 +738,19 @@ def run_test(
     rig: Rig | None = None,
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[float], None] | None = None,
+    pacing: Pacing | None = None,
 ) -> TestResult:
     """Run one numerical or RTHS test (see the module docstring and docs/ARCHITECTURE.md).
+
+    `pacing` says how a paced test waits for its deadlines and what runs around its loop
+    (`rtho.rths.pacing`; the agent's `--realtime` environment); unpaced tests ignore it.
 
     The test's linear algebra is small (gate eigenvalues, ZOH matrix exponentials, the
     identification fit), so BLAS runs single-threaded: otherwise idle BLAS worker threads
     spin-wait on the loop's cores after the gate and about doubled the loop's CPU time.
     """
     with _blas_controller().limit(limits=1, user_api="blas"):
-        return _run_test(request, rig, should_stop, progress)
+        return _run_test(request, rig, should_stop, progress, pacing)
 
 
 _BLAS: list[ThreadpoolController] = []
@@ -779,6 +769,7 @@ def _run_test(
     rig: Rig | None,
     should_stop: Callable[[], bool] | None,
     progress: Callable[[float], None] | None,
+    pacing: Pacing | None = None,
 ) -> TestResult:
     _validate(request)
     opts = {**DEFAULT_OPTIONS, **(request.options or {})}
@@ -1008,8 +999,8 @@ def _run_test(
             advance = _generic_advance(rig, control, last_cmd, order)
 
     cpu0 = time.process_time()
-    done, code, interrupted, lateness, wall = _drive(
-        advance, n, dt, bool(request.paced), should_stop, progress
+    done, code, interrupted, lateness, wall, realtime = _drive(
+        advance, n, dt, bool(request.paced), should_stop, progress, pacing, (out,)
     )
     cpu_s = time.process_time() - cpu0
     events: list[dict[str, Any]] = []
@@ -1048,6 +1039,8 @@ def _run_test(
                 metrics["peak_abs_acc"] / ref.metrics["peak_abs_acc"] - 1.0
             )
     timing = timing_stats(lateness, done, dt, wall, bool(request.paced))
+    if realtime:
+        timing["realtime"] = realtime
     timing["cpu_s"] = float(cpu_s)  # process CPU time of the loop (robust on a loaded machine)
     timing["x_real_time_cpu"] = float(done * dt / cpu_s) if cpu_s > 0 else math.inf
     if hasattr(rig, "max_abs_command"):

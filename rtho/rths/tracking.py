@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from rtho.rths.pacing import lateness_histogram
+
 MAX_LAG = 49  # benchmark: lags 0..49 samples
 
 
@@ -119,7 +121,11 @@ def response_criteria(
 def timing_stats(
     lateness_s: np.ndarray | None, n_steps: int, dt: float, wall_s: float, paced: bool
 ) -> dict[str, Any]:
-    """Per-step lateness statistics (paced) and the speed relative to real time."""
+    """Per-step lateness statistics (paced) and the speed relative to real time.
+
+    Paced: p50 / p99 / p99.9 / max lateness (s), `overruns` (steps later than one period),
+    `late_over_500us`, `late_over_1ms` and the `lateness_histogram` (`rtho.rths.pacing`).
+    """
     sim_s = n_steps * dt
     out: dict[str, Any] = {
         "steps": int(n_steps),
@@ -129,6 +135,7 @@ def timing_stats(
         "max_lateness_s": 0.0,
         "p50_lateness_s": 0.0,
         "p99_lateness_s": 0.0,
+        "p999_lateness_s": 0.0,
         "overruns": 0,
     }
     if lateness_s is not None and len(lateness_s):
@@ -136,5 +143,9 @@ def timing_stats(
         out["max_lateness_s"] = float(np.max(late))
         out["p50_lateness_s"] = float(np.percentile(late, 50))
         out["p99_lateness_s"] = float(np.percentile(late, 99))
+        out["p999_lateness_s"] = float(np.percentile(late, 99.9))
         out["overruns"] = int(np.count_nonzero(late > dt))
+        out["late_over_500us"] = int(np.count_nonzero(late > 0.5e-3))
+        out["late_over_1ms"] = int(np.count_nonzero(late > 1e-3))
+        out["lateness_histogram"] = lateness_histogram(late)
     return out

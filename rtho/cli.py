@@ -2,7 +2,7 @@
 
 Subcommands are loaded lazily: the science commands (`simulate`, `optimize`, `identify`,
 `records`) live in `rtho.commands` and `report` in `rtho.report`; `serve`, `db`, `token` and `demo` live in the server package
-and `agent` in the rig-agent package. This module is the only place in `rtho` that names those
+and `agent` and `rt-check` in the rig-agent package. This module is the only place in `rtho` that names those
 packages, and it imports them only when their command runs, so the science core itself never
 imports a web, database or HTTP library.
 """
@@ -27,6 +27,10 @@ LAZY_COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("server.demo:demo", "Run the seed's case-1 study end to end on this machine."),
     "serve": ("server.cli:serve", "Run the RTHO server (REST API, dashboard, study engine)."),
     "agent": ("rig_agent.cli:agent", "Run a rig agent that pulls tests and runs them on a rig."),
+    "rt-check": (
+        "rig_agent.rtcheck:rt_check",
+        "Check whether this PC can run a paced loop in real time (exit 0 ready, 1 not).",
+    ),
     "db": ("server.cli:db", "Database maintenance (migrations)."),
     "token": ("server.cli:token", "Create and list API tokens."),
     "simulate": ("rtho.commands:simulate", "Run one design under one record and print JSON."),

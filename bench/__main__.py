@@ -31,9 +31,10 @@ from bench.common import PYTHON, REPO, child_env, machine_info, write_json
 #: name -> (extra args for the full run, extra args for --quick, share of the full budget)
 BENCHES: dict[str, tuple[list[str], list[str], float]] = {
     "sim_speed": ([], ["--quick"], 0.12),
-    "paced": ([], ["--quick"], 0.14),
+    # off and on 20 s each beside a campaign (the issue-22 run: `python -m bench.paced --seconds 600`)
+    "paced": (["--seconds", "20"], ["--quick"], 0.16),
     "overhead": ([], ["--quick"], 0.24),
-    "campaign": ([], ["--quick"], 0.40),
+    "campaign": ([], ["--quick"], 0.38),
     "memory": ([], ["--quick"], 0.09),
     # quick forms: 4 RTHS tests per design for the mean objective (its own cached reference)
     "tests_until_stop": (

@@ -1,6 +1,7 @@
 // Test page: time histories (ground acceleration, floor absolute accelerations, base drift with
 // its limit), actuator tracking, damper force and hysteresis when present, tracking criteria,
-// timing statistics, safety events, and CSV / NPZ downloads of the measured channels.
+// timing statistics with the paced loop's lateness histogram, safety events, and CSV / NPZ
+// downloads of the measured channels.
 
 import { api, download } from "../api.js";
 import { brief, el, fmt, kvTable, plot, plotBox, showMessage } from "../ui.js";
@@ -18,6 +19,18 @@ export function channelArrays(payload) {
     arrays.t = Array.from({ length: n }, (_, i) => i * payload.dt);
   }
   return { arrays, units };
+}
+
+// A lateness bin's lower edge (s) as a label: "0", "2 µs", "1 ms".
+const edgeLabel = (s) => (s === 0 ? "0" : s < 1e-3 ? `${+(s * 1e6).toPrecision(3)} µs` : `${+(s * 1e3).toPrecision(3)} ms`);
+
+// timing.lateness_histogram {edges_s, counts} (rtho.rths.pacing) as bar labels and counts:
+// bin i holds the steps from edges_s[i] up to edges_s[i + 1], the last bin everything above.
+export function latenessBars(hist) {
+  const edges = hist?.edges_s || [];
+  const counts = hist?.counts || [];
+  const x = edges.map((e, i) => (i + 1 < edges.length ? `${edgeLabel(e)}–${edgeLabel(edges[i + 1])}` : `≥ ${edgeLabel(e)}`));
+  return { x, y: counts.slice(0, x.length) };
 }
 
 const line = (x, y, name, extra = {}) => ({ x, y, name, type: "scatter", mode: "lines", ...extra });
@@ -71,7 +84,8 @@ export async function renderTest(view, idText) {
   tables.append(
     el("section", { class: "card" }, el("h2", { text: "Metrics" }), kvTable(result.metrics, "metrics-table")),
     el("section", { class: "card" }, el("h2", { text: "Tracking criteria" }), kvTable(result.tracking, "tracking-table")),
-    el("section", { class: "card" }, el("h2", { text: "Timing statistics" }), kvTable(result.timing, "timing-table")),
+    el("section", { class: "card" }, el("h2", { text: "Timing statistics" }),
+      kvTable(Object.fromEntries(Object.entries(result.timing || {}).filter(([k]) => k !== "lateness_histogram")), "timing-table")),
     el(
       "section",
       { class: "card" },
@@ -81,6 +95,18 @@ export async function renderTest(view, idText) {
       result.safety_events?.length ? null : el("p", { class: "muted", text: "none" }),
     ),
   );
+
+  const hist = result.timing?.lateness_histogram;
+  if (hist?.counts?.length) {
+    const box = plotBox("plot-lateness", "Step lateness (paced loop)");
+    plots.append(el("section", { class: "card wide" }, el("h2", { text: "Step lateness (paced loop)" }), box));
+    const { x, y } = latenessBars(hist);
+    plot(box, [{ x, y, type: "bar", name: "steps" }], {
+      margin: { l: 60, r: 20, t: 40, b: 110 },
+      xaxis: { title: { text: "how late a step started after its deadline", standoff: 12 }, type: "category", automargin: true },
+      yaxis: { title: { text: "steps" }, type: "log" },
+    });
+  }
 
   if (test.status !== "done" && !result.metrics) {
     plots.append(el("p", { class: "muted", id: "no-channels", text: "No measured channels yet." }));

@@ -428,3 +428,54 @@ def test_spec_file_upload(stack: Stack, page: tuple[Any, Console], tmp_path: Pat
     pg.wait_for_url(re.compile(r".*#/study/\d+$"))
     pg.wait_for_selector("#study-title:has-text('from-file')")
     console.check(allow=("status of 422",))
+
+
+def test_paced_test_shows_its_lateness_histogram(
+    stack: Stack, page: tuple[Any, Console], artifacts: Path
+) -> None:
+    """A paced test (options.paced: the agent runs it on the wall clock) keeps its lateness
+    histogram from the loop through the agent's upload to the server, and its page plots it."""
+    lines = ["time,acceleration"] + [
+        f"{i * 0.01:.2f},{0.5 * math.sin(2 * math.pi * 2 * i * 0.01):.6f}" for i in range(150)
+    ]
+    with stack.api(stack.admin_token) as client:
+        up = client.post(
+            "/api/records",
+            files={"file": ("paced-burst.csv", "\n".join(lines) + "\n", "text/csv")},
+            data={"name": "paced burst"},
+        )
+        assert up.status_code == 201, up.text
+        record_id = up.json()["id"]
+    study_id = run_study(
+        stack,
+        {
+            "name": "paced",
+            "case": "two-story",
+            "records": [{"id": record_id, "scale": 1.0}],
+            "options": {"paced": True},
+            "optimizer": {
+                "name": "pso",
+                "seed": 4,
+                "settings": {"swarm_size": 1, "max_iterations": 1},
+            },
+        },
+    )
+    with stack.api(stack.admin_token) as client:
+        test_id = client.get(f"/api/studies/{study_id}/tests").json()[0]["id"]
+        timing = client.get(f"/api/tests/{test_id}").json()["result"]["timing"]
+    assert timing["paced"] is True and timing["steps"] > 1000
+    hist = timing["lateness_histogram"]
+    assert sum(hist["counts"]) == timing["steps"] and hist["edges_s"][0] == 0.0
+    assert timing["late_over_1ms"] <= timing["late_over_500us"] <= timing["steps"]
+    pg, console = page
+    sign_in(pg, stack, stack.admin_token)
+    pg.goto(f"{stack.url}/#/test/{test_id}")
+    assert_plot(pg, "#plot-lateness")
+    assert pg.locator("#plot-lateness .barlayer .point").count() == len(hist["counts"])
+    labels = pg.locator("#plot-lateness .xtick").all_text_contents()
+    assert labels[0] == "0–1 µs" and labels[-1] == "≥ 100 ms", labels
+    table = pg.locator("#timing-table").inner_text()
+    assert "p999_lateness_s" in table and "late_over_1ms" in table
+    assert "lateness_histogram" not in table
+    screenshot(pg, artifacts, "test-page-paced")
+    console.check()

@@ -108,7 +108,10 @@ class SimTarget:
         return any(lo <= step and (hi is None or step <= hi) for lo, hi in self.drop)
 
     def _reply(self, addr: Any, ptype: PacketType, seq: int, step: int, values: Any) -> None:
-        self.sock.sendto(pack(ptype, seq, step, values), addr)
+        try:
+            self.sock.sendto(pack(ptype, seq, step, values), addr)
+        except OSError as exc:  # no route back (link down, blackholed): the target runs on
+            log.warning("reply to %s for step %d not sent: %s", addr, step, exc)
 
     def _ack(self, addr: Any, seq: int, status: int) -> None:
         n_c = len(self.rig.command_names) if self.rig is not None else 0

@@ -8,6 +8,9 @@
 - that thread pinned to `cpu` (the last CPU the process may use by default);
 - `mlockall(MCL_CURRENT | MCL_FUTURE)`, so no page of the process is paged out or faulted in
   during the test (undone with `munlockall` after it);
+- the interpreter's switch interval lowered to 100 µs (`SWITCH_INTERVAL_S`), so the heartbeat
+  thread cannot hold the GIL against a woken loop for the default 5 ms (it still can while the
+  OS has descheduled it: a limit of one interpreter for loop and heartbeat);
 - and, in `rtho.rths.pacing`, the garbage collector frozen and disabled and the buffers
   pre-faulted.
 
@@ -24,6 +27,7 @@ import ctypes
 import logging
 import os
 import resource
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +42,10 @@ CAP_IPC_LOCK = 14  # <linux/capability.h>: lock memory beyond RLIMIT_MEMLOCK
 #: ours: a locked agent process needs about its resident size (≈ 270 MiB, bench/memory) and more
 #: for what it maps while locked; below this RLIMIT_MEMLOCK refuses mlockall
 MIN_MEMLOCK_BYTES = 1 << 30
+#: ours: the interpreter's thread switch interval while the loop runs (default 5 ms). The loop
+#: thread shares the GIL with the heartbeat thread; a smaller interval bounds how long a waiting
+#: loop thread can be kept from the GIL by a running heartbeat to about this, not 5 ms.
+SWITCH_INTERVAL_S = 100e-6
 
 log = logging.getLogger("rig_agent.realtime")
 
@@ -193,6 +201,7 @@ def realtime_thread(settings: RealtimeSettings) -> Iterator[dict[str, Any]]:
     libc = _libc()
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     affinity = os.sched_getaffinity(0)
+    switch = sys.getswitchinterval()
     applied: dict[str, Any] = {
         "mode": settings.mode,
         "priority": settings.priority,
@@ -209,6 +218,7 @@ def realtime_thread(settings: RealtimeSettings) -> Iterator[dict[str, Any]]:
         log.warning("realtime (best-effort): %s", what)
 
     try:
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         try:
             cpu = settings.loop_cpu()
             os.sched_setaffinity(0, {cpu})
@@ -226,6 +236,7 @@ def realtime_thread(settings: RealtimeSettings) -> Iterator[dict[str, Any]]:
             failed(f"SCHED_FIFO priority {settings.priority} failed: {exc.strerror or exc}")
         yield applied
     finally:
+        sys.setswitchinterval(switch)
         if applied["sched_fifo"]:
             os.sched_setscheduler(0, policy, param)
         if applied["mlockall"]:

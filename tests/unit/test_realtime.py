@@ -158,6 +158,7 @@ def test_realtime_thread_applies_to_the_calling_thread_only_and_restores() -> No
             assert os.sched_getscheduler(0) == os.SCHED_FIFO
             assert os.sched_getparam(0).sched_priority == 10
             assert os.sched_getaffinity(0) == {max(before)} == {applied["cpu"]}
+            assert sys.getswitchinterval() == pytest.approx(rt.SWITCH_INTERVAL_S)
             # the heartbeat-like thread started before keeps normal scheduling and every CPU
             assert os.sched_getscheduler(other.native_id) == os.SCHED_OTHER
             assert os.sched_getaffinity(other.native_id) == before
@@ -166,6 +167,7 @@ def test_realtime_thread_applies_to_the_calling_thread_only_and_restores() -> No
         other.join()
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
     assert os.sched_getaffinity(0) == before
+    assert sys.getswitchinterval() == pytest.approx(0.005)
 
 
 def test_best_effort_records_what_it_could_not_apply(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -98,20 +98,13 @@ class _LatenessTap:
 
 # ----------------------------------------------------------------------------- beside: campaign
 def campaign_spec(i: int) -> dict[str, Any]:
-    """A numerical case-1 PSO study of 4000 tests (it never stalls: `stall_iterations` 0)."""
-    from bench.campaign import RECORDS
+    """bench.campaign's numerical case-1 PSO study at 200 iterations (4000 tests), seed i."""
+    from bench.campaign import campaign_spec as seed_campaign
 
-    return {
-        "name": f"bench paced, beside {i}",
-        "case": "two-story",
-        "mode": "numerical",
-        "records": RECORDS,
-        "optimizer": {
-            "name": "pso",
-            "seed": i,
-            "settings": {"swarm_size": 5, "max_iterations": 200, "stall_iterations": 0},
-        },
-    }
+    spec = seed_campaign(200)
+    spec["name"] = f"bench paced, beside {i}"
+    spec["optimizer"]["seed"] = i
+    return spec
 
 
 def _drive_campaign(base_url: str, token: str, done: Any, stop_event: Any) -> None:

@@ -16,8 +16,6 @@ iproute2) or without netem in the kernel the tests skip with the reason.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -25,6 +23,7 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 from support.netns import NetPath, netem_unavailable, unavailable
+from support.targets import sim_target
 
 from rig_agent.hardware import TargetLinkError, UdpRig, make_hardware_rig
 from rtho.rths.rig import RigSetup
@@ -43,32 +42,8 @@ STEP_TIMEOUT_S = 0.25  # generous: the rules are under test, not the machine's l
 @contextmanager
 def target_behind_veth() -> Iterator[tuple[NetPath, str]]:
     """The sim target listening on the namespace's address; yields (path, 'ip:port')."""
-    with NetPath() as path:
-        proc = path.popen(
-            [
-                sys.executable,
-                "-m",
-                "rig_agent.sim_target",
-                "--host",
-                path.ns_ip,
-                "--port",
-                str(PORT),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-        )
-        try:
-            assert proc.stdout is not None
-            line = proc.stdout.readline()
-            assert line.startswith("RTHO sim target listening on"), (line, proc.stderr.read())
-            yield path, f"{path.ns_ip}:{PORT}"
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    with NetPath() as path, sim_target(host=path.ns_ip, port=PORT, wrap=path.ns_cmd([])):
+        yield path, f"{path.ns_ip}:{PORT}"
 
 
 def _rig(target: str, **config: float) -> tuple[UdpRig, int]:

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import socket
 import struct
-import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import numpy as np
 import pytest
+from support.targets import sim_target
 
 from rig_agent.hardware import (
     HARDWARE_TWINS,
@@ -258,26 +257,6 @@ def test_hardware_rig_needs_limits() -> None:
 
 
 # --------------------------------------------------------------------------- sim_target process
-
-
-@contextmanager
-def sim_target(kind: str = "sim-shake-table", drop: str = "") -> Iterator[int]:
-    cmd = [sys.executable, "-m", "rig_agent.sim_target", "--port", "0", "--kind", kind]
-    if drop:
-        cmd += ["--drop", drop]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert line.startswith("RTHO sim target listening on"), (line, proc.stderr.read())
-        yield int(line.rsplit(":", 1)[1])
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @pytest.mark.timeout(120)

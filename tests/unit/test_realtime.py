@@ -80,6 +80,14 @@ def test_config_file_and_flags(tmp_path: Path) -> None:
         build_config(**BASE, realtime_priority=50)
     with pytest.raises(ConfigError, match=r"realtime\.priority"):
         build_config(**BASE, realtime="on", realtime_priority=500)
+    # YAML 1.1 reads on / off as booleans: both forms mean the same
+    for text, expected in (
+        ("realtime: on\n", RealtimeSettings()),
+        ("realtime: {mode: on, cpu: 0}\n", RealtimeSettings(cpu=0)),
+        ("realtime: off\n", None),
+    ):
+        f.write_text(text)
+        assert build_config(**BASE, config_file=f).realtime == expected, text
     f.write_text("realtime: sometimes\n")
     with pytest.raises(ConfigError, match=r"rig.yaml: realtime must be one of"):
         build_config(**BASE, config_file=f)

@@ -440,5 +440,11 @@ def assess_test(
     finite = not any(c.check == "finite" for c in judge.failed)
     rths = expected.mode != "numerical" and expected.rig_kind != "numerical"
     if rths and complete and finite and channels.n_samples > 60:
-        _tracking(channels, acceptance, judge)
+        # J1's correlation is 51 dot products of the whole record: on a busy machine OpenBLAS's
+        # threads spin-wait for each (a case-2 verdict took 28 ms of CPU instead of ~3 ms), so it
+        # runs on one BLAS thread, as the loop does (its per-process controller)
+        from rtho.rths.loop import _blas_controller
+
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            _tracking(channels, acceptance, judge)
     return Verdict(valid=not judge.failed, failed=judge.failed)

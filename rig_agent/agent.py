@@ -40,6 +40,7 @@ import logging
 import math
 import random
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -54,6 +55,7 @@ from rig_agent.config import AgentConfig
 from rig_agent.outbox import Outbox, OutboxEntry
 from rig_agent.state import AgentState, AgentStateMachine
 from rtho.ground_motions import GroundMotion
+from rtho.provenance import software
 from rtho.rths.loop import DEFAULT_OPTIONS, TestRequest, default_identification, run_test
 from server.client import ApiError, Job, RthoClient
 
@@ -367,6 +369,7 @@ class Agent:
         self.tests_run = 0
         self.failures = 0  # tests that could not run here (rig fault, preparation error)
         self.identifications: dict[tuple[str, int], dict[str, Any]] = {}
+        self.identification_ids: dict[tuple[str, int], int | None] = {}  # server ids, if stored
         # events shared with the heartbeat thread and the signal handlers
         self.shutdown = threading.Event()  # finish the current test, then exit
         self.abort_now = threading.Event()  # stop the current test now (second SIGINT)
@@ -427,7 +430,7 @@ class Agent:
 
     def register(self) -> bool:
         """Register (retrying while the server is unreachable); False on shutdown or auth error."""
-        caps = self.config.capabilities()
+        caps = {**self.config.capabilities(), "software": software()}
         if self.rig is not None:
             caps["limits"] = {
                 "stroke_m": self.rig.limits.stroke_m,
@@ -567,8 +570,10 @@ class Agent:
             return cached
         row = self.client.latest_identification(kind)
         model = row.get("model") if row is not None else None
+        ident_id: int | None = None
         if isinstance(model, dict) and int(model.get("rate_hz", rate)) == rate:
-            self.log.info("using identification %s of %s from the server", row.get("id"), kind)
+            ident_id = row.get("id") if row is not None else None
+            self.log.info("using identification %s of %s from the server", ident_id, kind)
         else:
             self.log.info(
                 "no identification of %s at %d Hz on the server: measuring one on the rig",
@@ -584,11 +589,13 @@ class Agent:
                 fit.get("delay_max_ms", float("nan")),
             )
             try:
-                self.client.upload_identification(kind, json_safe(model))
+                stored = self.client.upload_identification(kind, json_safe(model))
+                ident_id = stored.get("id")
                 self.log.info("identification of %s uploaded", kind)
             except (ApiError, httpx.TransportError) as exc:
                 self.log.warning("could not upload the identification (%s); using it locally", exc)
         self.identifications[(kind, rate)] = model
+        self.identification_ids[(kind, rate)] = ident_id
         return model
 
     def _request(self, job: Job, identification: dict[str, Any] | None) -> Any:
@@ -712,7 +719,7 @@ class Agent:
                 self._interrupt(job, self._stop_reason(getattr(result, "reason", None)))
                 return
             self.machine.set(S.UPLOADING, f"result of test {job.test_id}")
-            self._store_result(job, result)
+            self._store_result(job, result, request)
         finally:
             heartbeat.finish()
             self._set_test(None)
@@ -728,7 +735,47 @@ class Agent:
             why = "interrupted"
         return f"{why}: {loop_reason}" if loop_reason and loop_reason not in why else why
 
-    def _store_result(self, job: Job, result: Any) -> None:
+    def provenance(self, job: Job, request: Any) -> dict[str, Any]:
+        """What this agent tells the server about how it ran a test (the result's
+        `meta["agent"]`): its software, rig configuration and limits, the identification the
+        compensator was built from and the options in force."""
+        limits = getattr(self.rig, "limits", None) or self.config.limits
+        key = (self.config.rig_kind, int(job.rate_hz))
+        ident = request.identification
+        options = {**DEFAULT_OPTIONS, **(request.options or {})}
+        return json_safe(
+            {
+                "name": self.config.name,
+                "rig_kind": self.config.rig_kind,
+                "software": software(),
+                "hardware": self.config.hardware,
+                "host": socket.gethostname(),
+                "config": dict(self.config.rig_config),
+                "udp": dict(self.config.udp),
+                "target": f"{self.config.target[0]}:{self.config.target[1]}"
+                if self.config.target
+                else None,
+                "limits": None
+                if limits is None
+                else {
+                    "stroke_m": limits.stroke_m,
+                    "velocity_m_s": limits.velocity_m_s,
+                    "force_n": limits.force_n,
+                },
+                "identification": None
+                if ident is None
+                else {"id": self.identification_ids.get(key), "fit": ident.get("fit")},
+                "options": {
+                    "compensation": bool(options.get("compensation")) and ident is not None,
+                    "paced": bool(request.paced),
+                    "realtime": options.get("realtime"),
+                    "rig": dict(self.config.rig_config),
+                    "in_force": options,
+                },
+            }
+        )
+
+    def _store_result(self, job: Job, result: Any, request: Any) -> None:
         """Write the result to the outbox (durable), then try to deliver it."""
         npz = result.channels.to_npz_bytes(compact=True)  # byte-shuffled: smaller to send and keep
         meta = dict(result.to_meta())
@@ -740,7 +787,7 @@ class Agent:
         stats = getattr(self.rig, "stats", None)
         if isinstance(stats, dict):
             meta["timing"] = {**(meta.get("timing") or {}), "link": dict(stats)}
-        meta["agent"] = {"name": self.config.name, "rig_kind": self.config.rig_kind}
+        meta["agent"] = self.provenance(job, request)
         self.outbox.put_result(job.test_id, job.lease_token, meta, npz)
         self.flush_outbox()
 

@@ -15,6 +15,7 @@ reuses, so a study run through the server reaches the same optimum as `rtho opti
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -109,6 +110,32 @@ def score_generation(
             )
         out.append(score_candidate(dict(params), list(per_record), spec.constraint.limit_m))
     return out
+
+
+def measured_metrics(
+    test_id: int,
+    status: str,
+    fail_reason: str | None,
+    result_status: str | None,
+    result_reason: str | None,
+    metrics: dict[str, Any] | None,
+) -> tuple[dict[str, Any], str | None]:
+    """The metrics a finished test gives its candidate's score, and why it gives none.
+
+    A `failed` test (no result) and an `aborted` / `refused` result have no measurement:
+    null peaks (scored infeasible) and a reason. So do metrics without finite peaks. The server's
+    engine and `rtho optimize --replay` score with this one rule.
+    """
+    if status == "failed":
+        return {"peak_abs_acc": None, "peak_drift": None}, fail_reason or "test failed"
+    if result_status != "completed":
+        why = f"test {test_id} {result_status}: {result_reason or 'no reason given'}"
+        return {"peak_abs_acc": None, "peak_drift": None}, why
+    out = dict(metrics or {})
+    peaks = (out.get("peak_abs_acc"), out.get("peak_drift"))
+    if not all(isinstance(v, int | float) and math.isfinite(v) for v in peaks):
+        return out, f"test {test_id}: the measured channels give no finite peak"
+    return out, None
 
 
 def group_metrics(

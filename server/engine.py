@@ -62,7 +62,12 @@ import numpy as np
 from sqlalchemy import Connection, bindparam, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session, defer
 
-from rtho.campaign import generation_fits, score_generation, tasks_for_generation
+from rtho.campaign import (
+    generation_fits,
+    measured_metrics,
+    score_generation,
+    tasks_for_generation,
+)
 from rtho.channels import Channels, ChannelsFormatError
 from rtho.objectives import test_metrics
 from rtho.optimizers import make_optimizer, optimizer_from_state
@@ -74,6 +79,7 @@ from server.config import Settings
 from server.db import Database
 from server.events import EventBus, emit
 from server.models import Agent, Candidate, Record, Result, Study, TestJob, utcnow
+from server.provenance import ProvenanceWriter
 
 TRANSITIONS: dict[str, tuple[str, ...]] = {
     "created": ("running", "failed"),
@@ -287,6 +293,7 @@ class Engine:
         # its spec (the spec is immutable).
         self._records: dict[str, RecordSamples] = {}
         self._study_job_fields: dict[int, dict[str, Any]] = {}
+        self.provenance = ProvenanceWriter(lambda record_id: self.record_samples(record_id).header)
 
     # -- helpers --------------------------------------------------------------------------------
 
@@ -528,16 +535,9 @@ class Engine:
         the result was accepted (`verify_upload`), never taken from the agent, so the generation
         can be scored without re-reading and re-filtering every blob under the study lock.
         """
-        if row.status == queue.FAILED:
-            return {"peak_abs_acc": None, "peak_drift": None}, row.fail_reason or "test failed"
-        if row.result_status != "completed":
-            why = f"test {row.id} {row.result_status}: {row.result_reason or 'no reason given'}"
-            return {"peak_abs_acc": None, "peak_drift": None}, why
-        metrics = dict(row.metrics or {})
-        peaks = (metrics.get("peak_abs_acc"), metrics.get("peak_drift"))
-        if not all(isinstance(v, int | float) and math.isfinite(v) for v in peaks):
-            return metrics, f"test {row.id}: the measured channels give no finite peak"
-        return metrics, None
+        return measured_metrics(
+            row.id, row.status, row.fail_reason, row.result_status, row.result_reason, row.metrics
+        )
 
     @staticmethod
     def _generation_finished(session: Session, study: Study) -> bool:
@@ -997,6 +997,13 @@ class Engine:
                 digest=upload.sha256,
             )
             if not duplicate:
+                self.provenance.write(
+                    conn,
+                    test.id,
+                    test.study_id,
+                    json_safe(upload.meta.get("agent")),
+                    upload.sha256 or hashlib.sha256(upload.blob).hexdigest(),
+                )
                 emit(
                     conn,
                     "test.done",

@@ -128,6 +128,8 @@ class Study(Base):
     tests_total: Mapped[int] = mapped_column(Integer, default=0)
     best: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     stop_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    # set on a study recreated from an archive (`rtho import`): where it came from; read-only
+    origin: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
@@ -199,6 +201,18 @@ class Result(Base):
     blob_sha256: Mapped[str] = mapped_column(String(64))
     bytes: Mapped[int] = mapped_column(BigInteger)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Provenance(Base):
+    """How a test was run (server.provenance): written with its accepted result, sealed by
+    the sha256 of its canonical JSON."""
+
+    __tablename__ = "provenance"
+    test_id: Mapped[int] = mapped_column(
+        ForeignKey("tests.id", ondelete="CASCADE"), primary_key=True
+    )
+    record: Mapped[dict[str, Any]] = mapped_column(JSON)
+    sha256: Mapped[str] = mapped_column(String(64))
 
 
 class Agent(Base):

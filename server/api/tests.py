@@ -25,6 +25,7 @@ from server.api.deps import (
 from server.client import ResultMeta
 from server.engine import json_safe
 from server.models import Result, TestJob
+from server.provenance import provenance_of
 
 router = APIRouter(prefix="/api/tests", tags=["tests"])
 
@@ -52,6 +53,11 @@ def _result(state: AppState, test_id: int) -> tuple[TestJob, Result | None]:
         return test, result
 
 
+def _provenance(state: AppState, test_id: int) -> dict[str, Any] | None:
+    with state.db.begin_read() as conn:
+        return provenance_of(conn, test_id)
+
+
 @router.get("/{test_id}")
 def get_test(test_id: DbId, _: Viewer, state: State) -> dict[str, Any]:
     """The test and its result (server metrics, tracking, timing, safety events)."""
@@ -74,6 +80,8 @@ def get_test(test_id: DbId, _: Viewer, state: State) -> dict[str, Any]:
         "lease_expires_at": test.lease_expires_at.isoformat() if test.lease_expires_at else None,
         "fail_reason": test.fail_reason,
         "result": None,
+        # how it was run (server.provenance); null until its result is accepted
+        "provenance": _provenance(state, test_id),
     }
     if result is not None:
         out["result"] = {

@@ -1,8 +1,8 @@
 """The `rtho` console script: one entry point for the lab, the server and the rig agent.
 
 Subcommands are loaded lazily: the science commands (`simulate`, `optimize`, `identify`,
-`records`) live in `rtho.commands` and `report` in `rtho.report`; `serve`, `db`, `token` and `demo` live in the server package
-and `agent` in the rig-agent package. This module is the only place in `rtho` that names those
+`records`) live in `rtho.commands` and `report` in `rtho.report`; `serve`, `db`, `token`, `demo`,
+`export` and `import` live in the server package and `agent` in the rig-agent package. This module is the only place in `rtho` that names those
 packages, and it imports them only when their command runs, so the science core itself never
 imports a web, database or HTTP library.
 """
@@ -29,6 +29,8 @@ LAZY_COMMANDS: dict[str, tuple[str, str]] = {
     "agent": ("rig_agent.cli:agent", "Run a rig agent that pulls tests and runs them on a rig."),
     "db": ("server.cli:db", "Database maintenance (migrations)."),
     "token": ("server.cli:token", "Create and list API tokens."),
+    "export": ("server.cli:export", "Write a whole study as one HDF5 or MATLAB file."),
+    "import": ("server.cli:import_", "Recreate a finished study from an archive, read-only."),
     "simulate": ("rtho.commands:simulate", "Run one design under one record and print JSON."),
     "optimize": ("rtho.commands:optimize", "Run a whole study in-process (OPT-SIM)."),
     "identify": ("rtho.commands:identify", "Identify a rig's plant from a white-noise test."),

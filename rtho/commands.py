@@ -318,6 +318,30 @@ def _spec_from_options(
         raise click.ClickException(f"invalid study:\n{exc}") from exc
 
 
+def _replay(path: Path, as_json: bool) -> None:
+    """`optimize --replay`: print the differences and exit 1 if there are any."""
+    from dataclasses import asdict
+
+    from rtho.archive import ArchiveError
+    from rtho.replay import replay
+
+    try:
+        report = replay(path)
+    except (ArchiveError, ValidationError) as exc:
+        raise click.ClickException(f"{path}: {exc}") from exc
+    if as_json:
+        click.echo(json.dumps(asdict(report), indent=2))
+    else:
+        for d in report.differences:
+            click.echo(f"{d.where}: {d.quantity} {d.archived!r} -> {d.replayed!r}")
+        click.echo(
+            f"study {report.study_id}: replayed {report.tests} tests and "
+            f"{report.candidates} candidates, {len(report.differences)} differences"
+        )
+    if report.differences:
+        raise SystemExit(1)
+
+
 @click.command()
 @click.option(
     "--spec",
@@ -363,6 +387,13 @@ def _spec_from_options(
     type=click.Path(dir_okay=False, path_type=Path),
     help="Write the full result (history, optimizer state) as JSON.",
 )
+@click.option(
+    "--replay",
+    "replay_path",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Re-score every test of a study archive (rtho export) with this code and report "
+    "every metric that changed (exit status 1 if any did); other options are ignored.",
+)
 def optimize(
     spec_path: Path | None,
     case: str | None,
@@ -374,12 +405,17 @@ def optimize(
     seed_from: Path | None,
     as_json: bool,
     out: Path | None,
+    replay_path: Path | None,
 ) -> None:
     """Run a whole study in this process and print the optimum.
 
     With --mode numerical this is the seed's OPT-SIM: every candidate is scored by the numerical
     model. With --mode rths every test runs on a simulated RTHS rig through the real-time loop.
+    With --replay FILE it re-scores an exported study instead.
     """
+    if replay_path is not None:
+        _replay(replay_path, as_json)
+        return
     from rtho.campaign import run_campaign
 
     spec = _spec_from_options(spec_path, case, records, optimizer, seed, mode, settings)

@@ -208,3 +208,74 @@ def token_list(database_url: str | None, data_dir: Path | None) -> None:
     for row in rows:
         state = " (revoked)" if row["revoked"] else ""
         click.echo(f"{row['id']:>4}  {row['name']:<24} {row['role']:<9} {row['created_at']}{state}")
+
+
+@click.command("export")
+@click.option("--study", "study_id", required=True, type=click.IntRange(min=1), help="Study id.")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["h5", "mat"]),
+    default=None,
+    help="h5 (HDF5) or mat (MATLAB 5); default: from the --out suffix, else h5.",
+)
+@click.option(
+    "--out", required=True, type=click.Path(dir_okay=False, path_type=Path), help="File to write."
+)
+@click.option("--database-url", default=None, help=_URL_HELP)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help=_DATA_HELP)
+def export(
+    study_id: int, fmt: str | None, out: Path, database_url: str | None, data_dir: Path | None
+) -> None:
+    """Write a whole study (spec, history, every test's provenance, metrics and channels) as
+    one HDF5 or MATLAB file; the layout is in docs/ARCHITECTURE.md."""
+    from server.archive import export_study
+    from server.blobs import BlobStore
+    from server.db import Database, check_schema
+
+    fmt = fmt or ("mat" if out.suffix.lower() == ".mat" else "h5")
+    settings = _settings(database_url, data_dir)
+    database = Database(settings.url)
+    tmp = out.with_name(out.name + ".part")
+    try:
+        check_schema(database.engine, settings.url)
+        n = export_study(database, BlobStore(settings.data_dir / "blobs"), study_id, fmt, tmp)
+        tmp.replace(out)
+    except (RuntimeError, LookupError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    finally:
+        tmp.unlink(missing_ok=True)
+        database.dispose()
+    click.echo(f"study {study_id}: {n} tests written to {out} ({fmt})")
+
+
+@click.command("import")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--database-url", default=None, help=_URL_HELP)
+@click.option("--data-dir", type=click.Path(path_type=Path), default=None, help=_DATA_HELP)
+def import_(file: Path, database_url: str | None, data_dir: Path | None) -> None:
+    """Recreate a finished study from an HDF5 or MATLAB archive on this server, read-only,
+    with every channel's checksum verified."""
+    from rtho.archive import ArchiveError
+    from server.archive import import_archive
+    from server.blobs import BlobStore
+    from server.db import Database, check_schema
+
+    settings = _settings(database_url, data_dir)
+    database = Database(settings.url)
+    try:
+        check_schema(database.engine, settings.url)
+        out = import_archive(database, BlobStore(settings.data_dir / "blobs"), file)
+    except (RuntimeError, ArchiveError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    finally:
+        database.dispose()
+    click.echo(
+        f"imported {file} as study {out['study_id']}: {out['tests']} tests, channels verified "
+        f"({out['blobs_identical']} stored byte for byte as exported)"
+        + (
+            f"; records whose samples differ here: {out['records_differing']}"
+            if out["records_differing"]
+            else ""
+        )
+    )

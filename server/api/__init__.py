@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
-from server.api import agents, events, identifications, records, studies, tests, tokens
+from server.api import (
+    agents,
+    events,
+    export,
+    identifications,
+    records,
+    studies,
+    tests,
+    tokens,
+)
 
 ROUTERS = [
     tokens.router,
     studies.router,
+    export.router,
     tests.router,
     records.router,
     agents.router,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import uuid
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -28,11 +29,11 @@ if PG_URL:
     _BACKENDS.append(pytest.param("postgresql", id="postgresql", marks=pytest.mark.postgres))
 
 
-@pytest.fixture(params=_BACKENDS)
-def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    """A fresh, empty database URL (SQLite file or a private PostgreSQL schema)."""
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'rtho.db'}"
+@contextmanager
+def fresh_database(backend: str, tmp_path: Path, name: str = "rtho") -> Iterator[str]:
+    """A fresh, empty database URL: a SQLite file, or a private PostgreSQL schema dropped after."""
+    if backend == "sqlite":
+        yield f"sqlite:///{tmp_path / f'{name}.db'}"
         return
     assert PG_URL is not None
     schema = f"rtho_test_{uuid.uuid4().hex[:12]}"
@@ -46,6 +47,26 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str
         with admin.begin() as conn:
             conn.execute(text(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE'))
         admin.dispose()
+
+
+@pytest.fixture(params=_BACKENDS)
+def backend(request: pytest.FixtureRequest) -> str:
+    """The database backend of this test: "sqlite" or "postgresql"."""
+    return str(request.param)
+
+
+@pytest.fixture
+def database_url(backend: str, tmp_path: Path) -> Iterator[str]:
+    """A fresh, empty database URL (SQLite file or a private PostgreSQL schema)."""
+    with fresh_database(backend, tmp_path) as url:
+        yield url
+
+
+@pytest.fixture
+def other_database_url(backend: str, tmp_path: Path) -> Iterator[str]:
+    """A second fresh database on the same backend (another server's, for import tests)."""
+    with fresh_database(backend, tmp_path, "other") as url:
+        yield url
 
 
 @pytest.fixture

@@ -1,0 +1,355 @@
+"""Study archives on SQLite and PostgreSQL: provenance per test, export (HDF5 and MATLAB) →
+import on another database with identical rows, metrics and channels bit for bit, the files
+read back with h5py and scipy.io.loadmat against the documented layout, and replay.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+import scipy.io
+from fastapi.testclient import TestClient
+from sqlalchemy import insert, select
+from support.live import test_settings
+
+from rtho.archive import ArchiveError, channel_sha256
+from rtho.catalog import load_record
+from rtho.channels import Channels
+from rtho.provenance import case_definition_sha256, numerical_model, verify_seal
+from rtho.replay import replay
+from rtho.spec import StudySpec
+from server.api.deps import MAX_ID
+from server.app import create_app
+from server.archive import export_study, import_archive
+from server.blobs import BlobStore
+from server.config import Settings
+from server.db import Database
+from server.engine import Engine, IllegalTransition
+from server.models import Candidate, Provenance, Record, Result, Study, TestJob, utcnow
+
+UPLOADED = "u-archivetest1"
+# columns that name rows of one database (ids) or secrets; everything else must round trip
+LOCAL = {"id", "study_id", "candidate_id", "agent_id", "test_id", "lease_token"}
+LOCAL |= {"lease_expires_at", "result_sha256", "blob_sha256"}
+
+
+def _engine(settings: Settings) -> Engine:
+    return Engine(Database(settings.url), BlobStore(settings.data_dir / "blobs"), settings)
+
+
+def _channels(params: dict[str, float], seed: int) -> Channels:
+    """Deterministic channels whose peaks depend on the design; one float32 channel."""
+    value = float(sum(params.values()))
+    t = np.arange(200) / 256.0
+    ch = Channels(dt=1 / 256)
+    ch.add("t", t, "s")
+    ch.add("ground_acc", np.sin(3 * t) * 0.5, "m/s^2")
+    ch.add("acc_base", np.sin(2 * np.pi * t) * (1.0 + value / 100.0), "m/s^2")
+    ch.add("acc_floor1", np.sin(2 * np.pi * t) * (2.0 + ((value - 50.0) / 50.0) ** 2), "m/s^2")
+    ch.add("disp_base", np.sin(2 * np.pi * t) * 0.001 * (1 + seed % 3), "m")
+    ch.add("command", (np.cos(t) * (1 + seed % 5)).astype(np.float32), "V")
+    return ch
+
+
+def _agent_meta(name: str) -> dict[str, Any]:
+    return {
+        "name": name,
+        "rig_kind": "numerical",
+        "software": {"package": "rtho", "version": "0.1.0", "git_commit": "abc123"},
+        "hardware": False,
+        "host": "lab-pc",
+        "config": {"stroke_m": 0.1},
+        "limits": {"stroke_m": 0.1, "velocity_m_s": 1.0, "force_n": 400.0},
+        "identification": {"id": 7, "fit": {"frf_nrmse_pct": 1.5}},
+        "options": {"compensation": True, "paced": False, "realtime": None, "rig": {}},
+    }
+
+
+def _run_study(engine: Engine) -> int:
+    """A small two-record study run to completion, one test aborted, with agent provenance."""
+    acc = np.ascontiguousarray(load_record("LA02-standin").acc[:500], dtype="<f8")
+    with engine.db.begin() as conn:
+        conn.execute(
+            insert(Record.__table__),
+            {
+                "id": UPLOADED,
+                "name": "uploaded",
+                "dt": 0.01,
+                "n_samples": 500,
+                "source": "test",
+                "description": "",
+                "acceleration": acc.tobytes(),
+                "created_at": utcnow(),
+            },
+        )
+    spec = StudySpec.model_validate(
+        {
+            "name": "archive test",
+            "case": "two-story",
+            "mode": "numerical",
+            "rate_hz": 256,
+            "records": [{"id": "LA02-standin", "scale": 0.1}, {"id": UPLOADED, "scale": 1.0}],
+            "optimizer": {
+                "name": "pso",
+                "seed": 3,
+                "settings": {"swarm_size": 3, "max_iterations": 2, "stall_iterations": 0},
+            },
+        },
+        context={"record_ids": ["LA02-standin", UPLOADED], "allow_files": False},
+    )
+    study_id = engine.create_study(spec)
+    agent = engine.register_agent("rig-a", "numerical", {"rig_kind": "numerical"}, None)
+    n = 0
+    while (job := engine.claim(agent)) is not None:
+        blob = _channels(job["params"], job["seed"]).to_npz_bytes(compact=True)
+        meta = {
+            "lease_token": job["lease_token"],
+            "status": "aborted" if n == 4 else "completed",
+            "reason": "stroke limit" if n == 4 else None,
+            "channels_sha256": hashlib.sha256(blob).hexdigest(),
+            "agent": _agent_meta("rig-a"),
+        }
+        engine.upload_result(job["test_id"], engine.verify_upload(meta, blob))
+        n += 1
+    with engine.db.read_session() as session:
+        assert session.get(Study, study_id).status == "completed"
+    return study_id
+
+
+@pytest.fixture
+def engine(settings: Settings) -> Iterator[Engine]:
+    eng = _engine(settings)
+    yield eng
+    eng.db.dispose()
+
+
+@pytest.fixture
+def study(engine: Engine) -> int:
+    return _run_study(engine)
+
+
+def _rows(db: Database, study_id: int) -> dict[str, Any]:
+    """Everything about a study but the database-local ids, in a comparable form."""
+
+    def strip(row: Any, table: Any) -> dict[str, Any]:
+        return {c.name: row._mapping[c.name] for c in table.columns if c.name not in LOCAL}
+
+    with db.read_session() as s:
+        study = s.execute(select(Study.__table__).where(Study.id == study_id)).one()
+        cands = s.execute(
+            select(Candidate.__table__)
+            .where(Candidate.study_id == study_id)
+            .order_by(Candidate.generation, Candidate.index)
+        ).all()
+        tests = s.execute(
+            select(TestJob.__table__).where(TestJob.study_id == study_id).order_by(TestJob.id)
+        ).all()
+        results = {
+            r.test_id: r
+            for r in s.execute(
+                select(Result.__table__).where(Result.test_id.in_([t.id for t in tests]))
+            )
+        }
+        prov = {
+            p.test_id: p.record
+            for p in s.execute(
+                select(Provenance).where(Provenance.test_id.in_([t.id for t in tests]))
+            ).scalars()
+        }
+    s_row = strip(study, Study.__table__)
+    s_row.pop("origin")
+    return {
+        "study": s_row,
+        "candidates": [strip(c, Candidate.__table__) for c in cands],
+        "tests": [strip(t, TestJob.__table__) for t in tests],
+        "results": [
+            strip(results[t.id], Result.__table__) if t.id in results else None for t in tests
+        ],
+        "blob_sha256": [results[t.id].blob_sha256 if t.id in results else None for t in tests],
+        "provenance": [prov.get(t.id) for t in tests],
+    }
+
+
+def test_provenance_is_written_with_the_result(engine: Engine, study: int) -> None:
+    with engine.db.read_session() as s:
+        tests = s.execute(select(TestJob).where(TestJob.study_id == study)).scalars().all()
+        records = {p.test_id: p for p in s.execute(select(Provenance)).scalars()}
+    assert tests and {t.id for t in tests} == set(records)
+    for t in tests:
+        p = records[t.id].record
+        assert verify_seal(p) and p["sha256"] == records[t.id].sha256
+        assert p["test"]["id"] == t.id and p["seeds"]["test"] == t.seed
+        assert p["seeds"]["optimizer"] == 3
+        assert p["channels_sha256"] == t.result_sha256
+        assert p["agent"]["name"] == "rig-a" and p["agent"]["software"]["git_commit"] == "abc123"
+        assert p["agent"]["limits"]["force_n"] == 400.0
+        assert p["identification"] == {"id": 7, "fit": {"frf_nrmse_pct": 1.5}}
+        assert p["options"]["compensation"] is True and p["options"]["paced"] is False
+        assert p["server"]["version"] == "0.1.0"
+        assert p["case"]["definition_sha256"] == case_definition_sha256("two-story")
+        assert p["model"] == numerical_model("two-story", t.params)
+        assert p["record"]["id"] == t.record_id and p["record"]["scale"] == t.scale
+        want = engine.record_samples(t.record_id).sha256
+        assert p["record"]["sha256"] == want
+    # a different design integrates a different model: its matrices hash differs
+    assert len({records[t.id].record["model"]["matrices_sha256"] for t in tests}) > 1
+
+
+def test_api_shows_provenance_and_exports(
+    settings: Settings, tokens: dict[str, str], study: int, tmp_path: Path
+) -> None:
+    h = {"Authorization": f"Bearer {tokens['viewer']}"}
+    with TestClient(create_app(settings)) as client:
+        tid = client.get(f"/api/studies/{study}/tests", headers=h).json()[0]["id"]
+        body = client.get(f"/api/tests/{tid}", headers=h).json()
+        assert verify_seal(body["provenance"]) and body["provenance"]["test"]["id"] == tid
+        for fmt, magic in (("h5", b"\x89HDF"), ("mat", b"MATLAB 5.0")):
+            r = client.get(f"/api/studies/{study}/export", params={"format": fmt}, headers=h)
+            assert r.status_code == 200, r.text
+            assert r.content.startswith(magic)
+            assert f"study-{study}.{fmt}" in r.headers["content-disposition"]
+            (tmp_path / f"api.{fmt}").write_bytes(r.content)
+            assert replay(tmp_path / f"api.{fmt}").differences == []
+        bad = client.get(f"/api/studies/{study}/export", params={"format": "csv"}, headers=h)
+        assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["query", "format"]
+        assert client.get(f"/api/studies/{MAX_ID}/export", headers=h).status_code == 404
+        assert client.get(f"/api/studies/{study}/export").status_code == 401
+    assert not list((settings.data_dir / "tmp").iterdir())  # the temporary files are gone
+
+
+@pytest.mark.parametrize("fmt", ["h5", "mat"])
+def test_round_trip_is_identical(
+    other_database_url: str, engine: Engine, study: int, tmp_path: Path, fmt: str
+) -> None:
+    path = tmp_path / f"study.{fmt}"
+    n = export_study(engine.db, engine.blobs, study, fmt, path)
+    before = _rows(engine.db, study)
+    assert n == len(before["tests"])
+    other = _engine(test_settings(other_database_url, tmp_path / "other"))
+    if True:
+        try:
+            out = import_archive(other.db, other.blobs, path)
+            assert out["tests"] == n and out["blobs_identical"] == n  # compact blobs: same bytes
+            after = _rows(other.db, out["study_id"])
+            assert after == before  # rows (metrics, verdicts, status, ...), provenance, history
+            for sha in before["blob_sha256"]:
+                assert other.blobs.get(sha) == engine.blobs.get(sha)  # channels bit for bit
+            with other.db.read_session() as s:
+                imported = s.get(Study, out["study_id"])
+                assert imported.origin["study_id"] == study and imported.status == "completed"
+                assert s.get(Record, UPLOADED) is not None  # the uploaded record came along
+            with pytest.raises(IllegalTransition):
+                other.pause(out["study_id"], "deferred")  # read-only: a finished study
+        finally:
+            other.db.dispose()
+
+
+def test_import_refuses_tampered_channels(engine: Engine, study: int, tmp_path: Path) -> None:
+    path = tmp_path / "study.h5"
+    export_study(engine.db, engine.blobs, study, "h5", path)
+    with h5py.File(path, "r+") as f:
+        first = next(iter(f["tests"].values()))
+        first["channels"]["acc_base"][3] += 1e-12
+    with pytest.raises(ArchiveError, match=r"acc_base.*sha256"):
+        import_archive(engine.db, engine.blobs, path)
+
+
+def test_hdf5_layout(engine: Engine, study: int, tmp_path: Path) -> None:
+    path = tmp_path / "study.h5"
+    export_study(engine.db, engine.blobs, study, "h5", path)
+    rows = _rows(engine.db, study)
+    with h5py.File(path, "r") as f:
+        assert f.attrs["format"] == "rtho-study-archive" and f.attrs["format_version"] == 1
+        assert f["study"].attrs["case"] == "two-story"
+        assert json.loads(f["study/spec"].asstr()[()])["name"] == "archive test"
+        assert json.loads(f["study/case_definition"].asstr()[()])["id"] == "two-story"
+        hist = f["history"]
+        assert len(hist["generation"]) == len(rows["candidates"])
+        assert hist["objective"].attrs["unit"] == "m/s^2"
+        assert hist["params/cb"].attrs["unit"] == "N·s/m"
+        np.testing.assert_array_equal(
+            hist["params/cb"][()], [c["params"]["cb"] for c in rows["candidates"]]
+        )
+        ids = sorted(r.attrs["id"] for r in f["records"].values())
+        assert ids == sorted(["LA02-standin", UPLOADED])
+        assert f["records/000"].attrs["unit"] == "m/s^2"
+        groups = list(f["tests"].values())
+        assert len(groups) == len(rows["tests"])
+        for g, test, result in zip(groups, rows["tests"], rows["results"], strict=True):
+            assert g.attrs["seed"] == test["seed"] and g.attrs["status"] == "done"
+            assert g.attrs["result_status"] == result["status"]
+            assert g["params/cb"][()] == test["params"]["cb"]
+            assert g["params/cb"].attrs["unit"] == "N·s/m"
+            if result["status"] == "completed":
+                assert g["metrics/peak_abs_acc"][()] == result["metrics"]["peak_abs_acc"]
+                assert g["metrics/peak_abs_acc"].attrs["unit"] == "m/s^2"
+                assert g["metrics/peak_drift"].attrs["unit"] == "m"
+            ch = g["channels"]
+            assert ch.attrs["dt"] == 1 / 256 and ch["disp_base"].attrs["unit"] == "m"
+            assert ch["command"].dtype == np.float32  # stored in its own dtype
+            assert ch["acc_base"].attrs["sha256"] == channel_sha256(ch["acc_base"][()])
+            assert verify_seal(json.loads(g["provenance"].asstr()[()]))
+            assert "verdict" in g
+
+
+def test_matlab_layout(engine: Engine, study: int, tmp_path: Path) -> None:
+    path = tmp_path / "study.mat"
+    export_study(engine.db, engine.blobs, study, "mat", path)
+    rows = _rows(engine.db, study)
+    m = scipy.io.loadmat(path, simplify_cells=True)
+    assert m["archive"]["format"] == "rtho-study-archive"
+    assert m["study"]["case_id"] == "two-story" and m["study"]["spec"]["name"] == "archive test"
+    np.testing.assert_array_equal(
+        m["history"]["params"]["cb"], [c["params"]["cb"] for c in rows["candidates"]]
+    )
+    names = list(m["test_index"]["variables"])
+    assert len(names) == len(rows["tests"]) and names[0].startswith("test_")
+    for name, test, result in zip(names, rows["tests"], rows["results"], strict=True):
+        v = m[name]
+        assert v["seed"] == test["seed"] and v["record_id"] == test["record_id"]
+        assert v["params"]["cb"] == test["params"]["cb"]
+        assert v["result_status"] == result["status"]
+        if result["status"] == "completed":
+            assert v["metrics"]["peak_abs_acc"] == result["metrics"]["peak_abs_acc"]
+            assert v["metric_units"]["peak_abs_acc"] == "m/s^2"
+        assert v["units"]["disp_base"] == "m" and v["channels"]["command"].dtype == np.float32
+        assert v["channel_sha256"]["acc_base"] == channel_sha256(v["channels"]["acc_base"])
+        assert v["provenance"]["agent"]["name"] == "rig-a"
+        assert verify_seal(json.loads(v["provenance_json"]))
+    rec = m[m["test_index"]["records"][0]]
+    assert rec["unit"] == "m/s^2" and rec["id"] == "LA02-standin"
+
+
+def test_replay_reports_nothing_for_unchanged_code(
+    engine: Engine, study: int, tmp_path: Path
+) -> None:
+    for fmt in ("h5", "mat"):
+        path = tmp_path / f"study.{fmt}"
+        export_study(engine.db, engine.blobs, study, fmt, path)
+        report = replay(path)
+        assert report.tests == len(_rows(engine.db, study)["tests"])
+        assert report.candidates == len(_rows(engine.db, study)["candidates"])
+        assert report.differences == []
+
+
+def test_replay_reports_a_changed_metric(engine: Engine, study: int, tmp_path: Path) -> None:
+    path = tmp_path / "study.h5"
+    export_study(engine.db, engine.blobs, study, "h5", path)
+    with h5py.File(path, "r+") as f:
+        g = next(g for g in f["tests"].values() if g.attrs["result_status"] == "completed")
+        row = json.loads(g["result_row"].asstr()[()])
+        row["metrics"]["peak_drift"] *= 1.01  # as if older code had scored it differently
+        del g["result_row"]
+        g.create_dataset("result_row", data=json.dumps(row), dtype=h5py.string_dtype())
+        tid = int(g.attrs["id"])
+    found = replay(path).differences
+    assert [(d.where, d.quantity) for d in found if d.where.startswith("test")] == [
+        (f"test {tid}", "peak_drift")
+    ]

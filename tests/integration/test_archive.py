@@ -353,3 +353,49 @@ def test_replay_reports_a_changed_metric(engine: Engine, study: int, tmp_path: P
     assert [(d.where, d.quantity) for d in found if d.where.startswith("test")] == [
         (f"test {tid}", "peak_drift")
     ]
+
+
+def test_cli_export_import_and_replay(
+    settings: Settings, other_database_url: str, study: int, tmp_path: Path
+) -> None:
+    from click.testing import CliRunner
+
+    from rtho.cli import main
+
+    runner = CliRunner()
+    src = ["--database-url", settings.url, "--data-dir", str(settings.data_dir)]
+    out = tmp_path / "cli.mat"
+    done = runner.invoke(main, ["export", "--study", str(study), "--out", str(out), *src])
+    assert done.exit_code == 0, done.output
+    assert "(mat)" in done.output and out.read_bytes().startswith(b"MATLAB 5.0")
+    missing = runner.invoke(
+        main, ["export", "--study", "999", "--out", str(tmp_path / "x.h5"), *src]
+    )
+    assert missing.exit_code != 0 and "study 999 not found" in missing.output
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "x.h5.part").exists()
+
+    replayed = runner.invoke(main, ["optimize", "--replay", str(out)])
+    assert replayed.exit_code == 0, replayed.output
+    assert replayed.output.strip().endswith(", 0 differences")
+
+    other = test_settings(other_database_url, tmp_path / "other")
+    dst = ["--database-url", other.url, "--data-dir", str(other.data_dir)]
+    imported = runner.invoke(main, ["import", str(out), *dst])
+    assert imported.exit_code == 0, imported.output
+    assert "channels verified" in imported.output
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not an archive")
+    refused = runner.invoke(main, ["import", str(bad), *dst])
+    assert refused.exit_code != 0 and "neither an HDF5 nor a MATLAB 5 file" in refused.output
+
+
+def test_import_refuses_an_unfinished_study(engine: Engine, tmp_path: Path) -> None:
+    spec = StudySpec.model_validate(
+        {"name": "running", "case": "two-story", "rate_hz": 256}, context={"allow_files": False}
+    )
+    running = engine.create_study(spec)
+    path = tmp_path / "running.h5"
+    assert export_study(engine.db, engine.blobs, running, "h5", path) > 0  # queued tests
+    assert replay(path).differences == []  # nothing measured yet: nothing to differ
+    with pytest.raises(ArchiveError, match="only a finished study"):
+        import_archive(engine.db, engine.blobs, path)

@@ -10,7 +10,15 @@ Storage: the blob store's bytes on disk (every file under the server data dir ex
 database) divided by the tests done, and the same normalised to the target's 40-s, 8-channel
 test (bytes × 40 s / duration × 8 / channels). Lossless: one test's channels are downloaded
 (NPZ) and compared bit for bit with a local `run_test` of the same design, record and seed (the
-numerical model is deterministic). Writes `bench/results/memory.json`.
+numerical model is deterministic).
+
+Export: a finished study of `--export-tests` tests (1000; `--quick` 100) is stored through the
+engine's upload path (each test the real 1024-Hz channels of one numerical case-1 test, scaled
+by a per-test factor so that every blob differs, with its provenance), then a fresh server
+exports it over GET /api/studies/{id}/export, HDF5 then MATLAB, streamed to a file. The server's
+VmRSS is sampled every 20 ms; the growth is the highest sample during the exports minus VmRSS
+just before the first one (so the first export's imports of h5py and scipy.io count).
+Writes `bench/results/memory.json`.
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from bench.common import (
     stop_process,
 )
 
+TARGET_EXPORT_GROWTH_MIB = 100.0  # issue 23: exporting a 1000-test study grows RSS < 100 MiB
 TARGET_RSS_MIB = 300.0  # the brief: < 300 MB RSS each (read as MiB, the stricter reading)
 TARGET_BYTES_PER_TEST = 1_000_000  # the brief: ≤ 1 MB per 40-s, 8-channel test
 RECORD = {"id": "LA02-standin", "scale": 0.1}
@@ -165,17 +174,138 @@ def run(backend: str, iterations: int, root: Path, timeout_s: float) -> dict[str
     }
 
 
+def populate(url: str, data_dir: Path, n_tests: int) -> int:
+    """A completed numerical case-1 study of `n_tests` tests, stored as agents store results."""
+    import hashlib
+
+    from rtho.catalog import load_record
+    from rtho.channels import Channels
+    from rtho.rths.loop import TestRequest, run_test
+    from rtho.spec import StudySpec
+    from server.blobs import BlobStore
+    from server.config import Settings
+    from server.db import Database
+    from server.engine import Engine
+
+    swarm = 10
+    study = StudySpec.model_validate(
+        {
+            **spec(n_tests // swarm),
+            "name": f"bench export {n_tests}",
+            "optimizer": {
+                "name": "pso",
+                "seed": 0,
+                "settings": {
+                    "swarm_size": swarm,
+                    "max_iterations": n_tests // swarm,
+                    "stall_iterations": 0,
+                },
+            },
+        },
+        context={"allow_files": False},
+    )
+    base = run_test(
+        TestRequest(
+            "two-story", "numerical", {"cb": 60.0}, load_record(RECORD["id"]), RECORD["scale"], 1024
+        )
+    ).channels
+    engine = Engine(Database(url), BlobStore(data_dir / "blobs"), Settings(database_url=url))
+    try:
+        sid = engine.create_study(study)
+        agent = engine.register_agent("bench-export", "numerical", {}, None)
+        k = 0
+        while (job := engine.claim(agent)) is not None:
+            ch = Channels(dt=base.dt)
+            for name in base.names():
+                factor = 1.0 if name == "t" else 1.0 + 1e-4 * k
+                ch.add(name, base[name] * factor, base.units[name])
+            blob = ch.to_npz_bytes(compact=True)
+            meta = {
+                "lease_token": job["lease_token"],
+                "status": "completed",
+                "channels_sha256": hashlib.sha256(blob).hexdigest(),
+                "agent": {"name": "bench-export", "rig_kind": "numerical"},
+            }
+            engine.upload_result(job["test_id"], engine.verify_upload(meta, blob))
+            k += 1
+    finally:
+        engine.db.dispose()
+    return sid
+
+
+def export_run(backend: str, n_tests: int, root: Path) -> dict[str, Any]:
+    """Populate, then export over HTTP twice (h5, mat) while sampling the server's VmRSS."""
+    import threading
+
+    import httpx
+
+    data_dir = root / f"{backend}-export"
+    url = prepare_backend(backend, data_dir)
+    t0 = time.perf_counter()
+    sid = populate(url, data_dir / "server", n_tests)
+    populate_s = time.perf_counter() - t0
+    (token,) = create_tokens(url, [("mem-export", "viewer")])
+    server = ServerProcess(url, data_dir / "server").start()
+    out: dict[str, Any] = {"backend": backend, "tests": n_tests, "populate_s": populate_s}
+    try:
+        assert server.proc is not None
+        pid = server.proc.pid
+        headers = {"Authorization": f"Bearer {token}"}
+        with httpx.Client(base_url=server.base_url, headers=headers, timeout=600.0) as http:
+            assert http.get(f"/api/studies/{sid}").json()["status"] == "completed"
+            before = proc_status_kib(pid, "VmRSS") or 0
+            out["rss_before_mib"] = before / 1024.0
+            for fmt in ("h5", "mat"):
+                peak = [before]
+                done = threading.Event()
+
+                def sample(peak: list[int] = peak, done: threading.Event = done) -> None:
+                    while not done.is_set():
+                        peak[0] = max(peak[0], proc_status_kib(pid, "VmRSS") or 0)
+                        done.wait(0.02)
+
+                sampler = threading.Thread(target=sample, daemon=True)
+                sampler.start()
+                path = root / f"study.{fmt}"
+                t1 = time.perf_counter()
+                with (
+                    http.stream("GET", f"/api/studies/{sid}/export", params={"format": fmt}) as r,
+                    path.open("wb") as f,
+                ):
+                    r.raise_for_status()
+                    for chunk in r.iter_bytes(1 << 20):
+                        f.write(chunk)
+                wall = time.perf_counter() - t1
+                done.set()
+                sampler.join()
+                out[fmt] = {
+                    "export_s": wall,
+                    "file_bytes": path.stat().st_size,
+                    "rss_growth_mib": (peak[0] - before) / 1024.0,
+                }
+                path.unlink()
+    finally:
+        server.stop()
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark, print the table, write the JSON."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="2 iterations (10 tests)")
     parser.add_argument("--backend", default="sqlite", choices=["sqlite", "postgresql"])
     parser.add_argument("--timeout", type=float, default=180.0)
+    parser.add_argument(
+        "--export-tests", type=int, default=None, help="tests in the exported study (1000)"
+    )
     args = parser.parse_args(argv)
     iterations = 2 if args.quick else 4
+    n_export = args.export_tests or (100 if args.quick else 1000)
     with tempfile.TemporaryDirectory(prefix="rtho-bench-memory-") as tmp:
         r = run(args.backend, iterations, Path(tmp), args.timeout)
+        r["export"] = export_run(args.backend, n_export, Path(tmp))
     check = r["lossless"]
+    ex = r["export"]
     rows = [
         Row("server peak RSS (VmHWM)", r["peak_rss_mib"]["server"], "MiB", TARGET_RSS_MIB, "lower"),
         Row("agent peak RSS (VmHWM)", r["peak_rss_mib"]["agent"], "MiB", TARGET_RSS_MIB, "lower"),
@@ -207,6 +337,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             note="1 = identical",
         ),
     ]
+    for fmt, label in (("h5", "HDF5"), ("mat", "MATLAB")):
+        rows.append(
+            Row(
+                f"server RSS growth exporting a {n_export}-test study ({label})",
+                ex[fmt]["rss_growth_mib"],
+                "MiB",
+                TARGET_EXPORT_GROWTH_MIB if n_export >= 1000 else None,
+                "lower",
+                note=f"{ex[fmt]['file_bytes'] / 2**20:.0f} MiB file in {ex[fmt]['export_s']:.1f} s",
+            )
+        )
     report("memory", f"Memory and storage ({args.backend}, short campaign)", rows, r)
     return 0
 

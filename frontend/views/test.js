@@ -1,6 +1,7 @@
 // Test page: time histories (ground acceleration, floor absolute accelerations, base drift with
 // its limit), actuator tracking, damper force and hysteresis when present, tracking criteria,
-// timing statistics, safety events, and CSV / NPZ downloads of the measured channels.
+// timing statistics, safety events, the provenance record (how the test was run), and CSV / NPZ
+// downloads of the measured channels.
 
 import { api, download } from "../api.js";
 import { brief, el, fmt, kvTable, plot, plotBox, showMessage } from "../ui.js";
@@ -18,6 +19,26 @@ export function channelArrays(payload) {
     arrays.t = Array.from({ length: n }, (_, i) => i * payload.dt);
   }
   return { arrays, units };
+}
+
+// The provenance record (server.provenance) as rows "agent.limits.stroke_m" -> value.
+export function provenanceRows(record, prefix = "") {
+  const rows = [];
+  for (const [k, v] of Object.entries(record || {})) {
+    const key = prefix ? `${prefix}.${k}` : k;
+    if (v && typeof v === "object" && !Array.isArray(v)) rows.push(...provenanceRows(v, key));
+    else rows.push([key, v]);
+  }
+  return rows;
+}
+
+function provenanceCard(record) {
+  const body = record
+    ? el("table", { class: "kv", id: "provenance-table", "data-testid": "provenance-table" },
+      el("tbody", {}, provenanceRows(record).map(([k, v]) =>
+        el("tr", {}, el("th", { text: k }), el("td", { text: brief(v) })))))
+    : el("p", { class: "muted", id: "provenance-table", "data-testid": "provenance-table", text: "recorded when the result is accepted" });
+  return el("section", { class: "card wide", id: "test-provenance" }, el("h2", { text: "Provenance" }), body);
 }
 
 const line = (x, y, name, extra = {}) => ({ x, y, name, type: "scatter", mode: "lines", ...extra });
@@ -80,6 +101,7 @@ export async function renderTest(view, idText) {
         (result.safety_events || []).map((e) => el("li", { text: typeof e === "object" ? Object.entries(e).map(([k, v]) => `${k}=${brief(v)}`).join(" ") : String(e) }))),
       result.safety_events?.length ? null : el("p", { class: "muted", text: "none" }),
     ),
+    provenanceCard(test.provenance),
   );
 
   if (test.status !== "done" && !result.metrics) {

@@ -182,6 +182,9 @@ def test_create_study_from_form_runs_to_completion(
     assert pg.locator("#plot-drift .scatterlayer .trace").count() >= 2
     assert pg.locator("#metrics-table td").count() > 0
     pg.wait_for_selector("#timing-table")
+    provenance = pg.locator("#provenance-table").inner_text()
+    assert "server.version" in provenance and "agent.name" in provenance
+    assert "model.matrices_sha256" in provenance and "record.sha256" in provenance
     with pg.expect_download() as info:
         pg.click("#download-csv")
     csv_path = artifacts / "test-channels.csv"

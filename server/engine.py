@@ -999,8 +999,7 @@ class Engine:
             if not duplicate:
                 self.provenance.write(
                     conn,
-                    test.id,
-                    test.study_id,
+                    test,
                     json_safe(upload.meta.get("agent")),
                     upload.sha256 or hashlib.sha256(upload.blob).hexdigest(),
                 )

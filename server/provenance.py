@@ -25,30 +25,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from sqlalchemy import Connection, bindparam, insert, select
+from sqlalchemy import Connection, Row, insert, select
 
 from rtho.provenance import case_definition_sha256, numerical_model, seal, sha256_json, software
-from server.models import Agent, Provenance, Study, TestJob
+from server.models import Provenance, Study
 
-_TESTS, _AGENTS, _STUDIES = TestJob.__table__, Agent.__table__, Study.__table__
-_PROV = Provenance.__table__
-_TEST_AND_AGENT = (
-    select(
-        _TESTS.c.params,
-        _TESTS.c.record_id,
-        _TESTS.c.record_index,
-        _TESTS.c.scale,
-        _TESTS.c.seed,
-        _TESTS.c.generation,
-        _TESTS.c.candidate_index,
-        _AGENTS.c.id.label("agent_id"),
-        _AGENTS.c.name.label("agent_name"),
-        _AGENTS.c.rig_kind.label("agent_rig_kind"),
-        _AGENTS.c.capabilities,
-    )
-    .select_from(_TESTS.outerjoin(_AGENTS, _AGENTS.c.id == _TESTS.c.agent_id))
-    .where(_TESTS.c.id == bindparam("tid"))
-)
+_STUDIES, _PROV = Study.__table__, Provenance.__table__
 _INSERT = insert(_PROV)
 _AGENT_KEYS = ("host", "hardware", "config", "udp", "target", "limits")
 
@@ -74,17 +56,15 @@ class ProvenanceWriter:
         self._record_header = record_header  # record id -> {"id","name","dt","n_samples","sha256"}
         self._studies: dict[int, dict[str, Any]] = {}
 
-    def build(
-        self, conn: Connection, test_id: int, study_id: int, sent: Any, channels: str
-    ) -> dict[str, Any]:
-        """The sealed record of one test from its rows and what the agent sent about itself
-        (the result's `meta["agent"]`, JSON-safe)."""
+    def build(self, conn: Connection, row: Row[Any], sent: Any, channels: str) -> dict[str, Any]:
+        """The sealed record of one test from its row (`server.queue.lock_for_result`'s) and
+        what the agent sent about itself (the result's `meta["agent"]`, JSON-safe)."""
+        test_id, study_id = int(row.id), int(row.study_id)
         study = self._studies.get(study_id)
         if study is None:
             study = self._studies[study_id] = _study_part(conn, study_id)
-        row = conn.execute(_TEST_AND_AGENT, {"tid": test_id}).one()
         sent = sent if isinstance(sent, dict) else {}
-        caps = dict(row.capabilities or {})
+        caps = dict(row.agent_capabilities or {})
         agent: dict[str, Any] = {
             "id": row.agent_id,
             "name": sent.get("name", row.agent_name),
@@ -138,12 +118,10 @@ class ProvenanceWriter:
         }
         return seal(record)
 
-    def write(
-        self, conn: Connection, test_id: int, study_id: int, sent: Any, channels: str
-    ) -> dict[str, Any]:
+    def write(self, conn: Connection, row: Row[Any], sent: Any, channels: str) -> dict[str, Any]:
         """Build the record and insert it in the caller's transaction (the result's)."""
-        record = self.build(conn, test_id, study_id, sent, channels)
-        conn.execute(_INSERT, {"test_id": test_id, "record": record, "sha256": record["sha256"]})
+        record = self.build(conn, row, sent, channels)
+        conn.execute(_INSERT, {"test_id": row.id, "record": record, "sha256": record["sha256"]})
         return record
 
 

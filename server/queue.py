@@ -147,6 +147,15 @@ _LOCK_FOR_RESULT = (
         _TESTS.c.candidate_index,
         _TESTS.c.result_sha256,
         _AGENTS.c.user_id.label("owner"),
+        # what the provenance record (server.provenance) takes from the rows, in this one read
+        _TESTS.c.params,
+        _TESTS.c.record_id,
+        _TESTS.c.record_index,
+        _TESTS.c.scale,
+        _TESTS.c.seed,
+        _AGENTS.c.name.label("agent_name"),
+        _AGENTS.c.rig_kind.label("agent_rig_kind"),
+        _AGENTS.c.capabilities.label("agent_capabilities"),
     )
     .select_from(_TESTS.outerjoin(_AGENTS, _AGENTS.c.id == _TESTS.c.agent_id))
     .where(_TESTS.c.id == bindparam("tid"))
@@ -266,7 +275,9 @@ def lock_for_result(conn: Connection, test_id: int) -> Row[Any]:
     """The test row for a result upload, under its row lock (one Core statement), or NotFound.
 
     Fields: id, study_id, status, lease_token, agent_id, generation, candidate_index,
-    result_sha256 and `owner` (the user id of the agent holding it, None if none).
+    result_sha256, `owner` (the user id of the agent holding it, None if none), and for the
+    provenance record params, record_id, record_index, scale, seed, agent_name,
+    agent_rig_kind, agent_capabilities.
     """
     row = conn.execute(_LOCK_FOR_RESULT, {"tid": test_id}).first()
     if row is None:

@@ -36,7 +36,7 @@ function provenanceCard(record) {
   const body = record
     ? el("table", { class: "kv", id: "provenance-table", "data-testid": "provenance-table" },
       el("tbody", {}, provenanceRows(record).map(([k, v]) =>
-        el("tr", {}, el("th", { text: k }), el("td", { text: brief(v) })))))
+        el("tr", {}, el("th", { text: k }), el("td", { text: Number.isInteger(v) ? String(v) : brief(v) })))))  // seeds and ids exactly
     : el("p", { class: "muted", id: "provenance-table", "data-testid": "provenance-table", text: "recorded when the result is accepted" });
   return el("section", { class: "card wide", id: "test-provenance" }, el("h2", { text: "Provenance" }), body);
 }

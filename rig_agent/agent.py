@@ -35,6 +35,7 @@ token refused), 130 after a second SIGINT.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import math
@@ -755,13 +756,7 @@ class Agent:
                 "target": f"{self.config.target[0]}:{self.config.target[1]}"
                 if self.config.target
                 else None,
-                "limits": None
-                if limits is None
-                else {
-                    "stroke_m": limits.stroke_m,
-                    "velocity_m_s": limits.velocity_m_s,
-                    "force_n": limits.force_n,
-                },
+                "limits": None if limits is None else dataclasses.asdict(limits),
                 "identification": None
                 if ident is None
                 else {"id": self.identification_ids.get(key), "fit": ident.get("fit")},

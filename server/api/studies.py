@@ -54,7 +54,7 @@ def study_summary(session: Session, study: Study) -> dict[str, Any]:
 
 
 def study_detail(session: Session, study: Study) -> dict[str, Any]:
-    """The full form: summary + spec + optimizer summary."""
+    """The full form: summary + spec + optimizer summary + origin (imported studies)."""
     state = decode_json(study.optimizer_state) if study.optimizer_state else {}
     return {
         **study_summary(session, study),
@@ -65,6 +65,7 @@ def study_detail(session: Session, study: Study) -> dict[str, Any]:
             "n_told": state.get("n_told"),
             "stop_reason": state.get("stop_reason"),
         },
+        "origin": study.origin,  # an imported study: the archive it came from (read-only)
     }
 
 

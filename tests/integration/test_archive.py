@@ -17,7 +17,7 @@ import pytest
 import scipy.io
 from fastapi.testclient import TestClient
 from sqlalchemy import insert, select
-from support.live import test_settings
+from support.live import role_tokens, test_settings
 
 from rtho.archive import ArchiveError, channel_sha256
 from rtho.catalog import load_record
@@ -383,6 +383,18 @@ def test_cli_export_import_and_replay(
     imported = runner.invoke(main, ["import", str(out), *dst])
     assert imported.exit_code == 0, imported.output
     assert "channels verified" in imported.output
+    token = role_tokens(other, "other")["viewer"]
+    with TestClient(create_app(other)) as client:
+        h = {"Authorization": f"Bearer {token}"}
+        (copy,) = client.get("/api/studies", headers=h).json()
+        detail = client.get(f"/api/studies/{copy['id']}", headers=h).json()
+        assert detail["status"] == "completed" and detail["origin"]["study_id"] == study
+        assert detail["origin"]["archive"] == "cli.mat"
+        op = role_tokens(other, "op")["operator"]
+        resume = client.post(
+            f"/api/studies/{copy['id']}/resume", headers={"Authorization": f"Bearer {op}"}
+        )
+        assert resume.status_code == 409  # read-only
     bad = tmp_path / "bad.h5"
     bad.write_bytes(b"not an archive")
     refused = runner.invoke(main, ["import", str(bad), *dst])

@@ -251,7 +251,8 @@ def export_run(backend: str, n_tests: int, root: Path) -> dict[str, Any]:
         assert server.proc is not None
         pid = server.proc.pid
         headers = {"Authorization": f"Bearer {token}"}
-        with httpx.Client(base_url=server.base_url, headers=headers, timeout=600.0) as http:
+        # the HDF5 file is written whole before the response starts: minutes on a loaded machine
+        with httpx.Client(base_url=server.base_url, headers=headers, timeout=3600.0) as http:
             assert http.get(f"/api/studies/{sid}").json()["status"] == "completed"
             before = proc_status_kib(pid, "VmRSS") or 0
             out["rss_before_mib"] = before / 1024.0

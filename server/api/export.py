@@ -17,22 +17,21 @@ from fastapi.responses import FileResponse
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
-from rtho.archive import FORMATS
 from server.api.deps import DbId, State, Viewer
-from server.archive import export_study
 
 router = APIRouter(prefix="/api/studies", tags=["studies"])
 
 
-@router.get(
-    "/{study_id}/export",
-    response_class=FileResponse,
-    responses={200: {"content": {f.media_type: {} for f in FORMATS.values()}}},
-)
+@router.get("/{study_id}/export", response_class=FileResponse)
 async def export(
     study_id: DbId, _: Viewer, state: State, format: Literal["h5", "mat"] = "h5"
 ) -> FileResponse:
-    """The whole study as one HDF5 or MATLAB file (layout: docs/ARCHITECTURE.md)."""
+    """The whole study as one HDF5 (application/x-hdf5) or MATLAB (application/x-matlab-data)
+    file (layout: docs/ARCHITECTURE.md)."""
+    # h5py and scipy.io load on the first export, not in every server process (≈ 13 MiB)
+    from rtho.archive import FORMATS
+    from server.archive import export_study
+
     tmp_dir = state.settings.data_dir / "tmp"
     tmp_dir.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(dir=tmp_dir, prefix=f"study-{study_id}-", suffix=f".{format}")

@@ -76,7 +76,12 @@ import numpy as np
 from sqlalchemy import Connection, bindparam, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session, defer
 
-from rtho.campaign import generation_fits, score_generation, tasks_for_generation
+from rtho.campaign import (
+    generation_fits,
+    measured_metrics,
+    score_generation,
+    tasks_for_generation,
+)
 from rtho.channels import Channels, ChannelsFormatError
 from rtho.objectives import test_metrics
 from rtho.optimizers import make_optimizer, optimizer_from_state
@@ -99,6 +104,7 @@ from server.models import (
     TestJob,
     utcnow,
 )
+from server.provenance import ProvenanceWriter
 
 TRANSITIONS: dict[str, tuple[str, ...]] = {
     "created": ("running", "failed"),
@@ -372,6 +378,7 @@ class Engine:
         # its spec (the spec is immutable).
         self._records: dict[str, RecordSamples] = {}
         self._study_job_fields: dict[int, dict[str, Any]] = {}
+        self.provenance = ProvenanceWriter(lambda record_id: self.record_samples(record_id).header)
 
     # -- helpers --------------------------------------------------------------------------------
 
@@ -613,16 +620,9 @@ class Engine:
         the result was accepted (`verify_upload`), never taken from the agent, so the generation
         can be scored without re-reading and re-filtering every blob under the study lock.
         """
-        if row.status == queue.FAILED:
-            return {"peak_abs_acc": None, "peak_drift": None}, row.fail_reason or "test failed"
-        if row.result_status != "completed":
-            why = f"test {row.id} {row.result_status}: {row.result_reason or 'no reason given'}"
-            return {"peak_abs_acc": None, "peak_drift": None}, why
-        metrics = dict(row.metrics or {})
-        peaks = (metrics.get("peak_abs_acc"), metrics.get("peak_drift"))
-        if not all(isinstance(v, int | float) and math.isfinite(v) for v in peaks):
-            return metrics, f"test {row.id}: the measured channels give no finite peak"
-        return metrics, None
+        return measured_metrics(
+            row.id, row.status, row.fail_reason, row.result_status, row.result_reason, row.metrics
+        )
 
     @staticmethod
     def _generation_finished(session: Session, study: Study) -> bool:
@@ -1199,6 +1199,12 @@ class Engine:
                 failed=failed,
             )
             if not duplicate:
+                self.provenance.write(
+                    conn,
+                    test,
+                    json_safe(upload.meta.get("agent")),
+                    upload.sha256 or hashlib.sha256(upload.blob).hexdigest(),
+                )
                 emit(
                     conn,
                     "test.done",

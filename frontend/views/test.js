@@ -1,6 +1,7 @@
 // Test page: time histories (ground acceleration, floor absolute accelerations, base drift with
 // its limit), actuator tracking, damper force and hysteresis when present, tracking criteria,
-// timing statistics with the paced loop's lateness histogram, safety events, and CSV / NPZ
+// timing statistics with the paced loop's lateness histogram, safety events, the provenance
+// record (how the test was run), and CSV / NPZ
 // downloads of the measured channels.
 
 import { api, download } from "../api.js";
@@ -31,6 +32,26 @@ export function latenessBars(hist) {
   const counts = hist?.counts || [];
   const x = edges.map((e, i) => (i + 1 < edges.length ? `${edgeLabel(e)}–${edgeLabel(edges[i + 1])}` : `≥ ${edgeLabel(e)}`));
   return { x, y: counts.slice(0, x.length) };
+}
+
+// The provenance record (server.provenance) as rows "agent.limits.stroke_m" -> value.
+export function provenanceRows(record, prefix = "") {
+  const rows = [];
+  for (const [k, v] of Object.entries(record || {})) {
+    const key = prefix ? `${prefix}.${k}` : k;
+    if (v && typeof v === "object" && !Array.isArray(v)) rows.push(...provenanceRows(v, key));
+    else rows.push([key, v]);
+  }
+  return rows;
+}
+
+function provenanceCard(record) {
+  const body = record
+    ? el("table", { class: "kv", id: "provenance-table", "data-testid": "provenance-table" },
+      el("tbody", {}, provenanceRows(record).map(([k, v]) =>
+        el("tr", {}, el("th", { text: k }), el("td", { text: Number.isInteger(v) ? String(v) : brief(v) })))))  // seeds and ids exactly
+    : el("p", { class: "muted", id: "provenance-table", "data-testid": "provenance-table", text: "recorded when the result is accepted" });
+  return el("section", { class: "card wide", id: "test-provenance" }, el("h2", { text: "Provenance" }), body);
 }
 
 const line = (x, y, name, extra = {}) => ({ x, y, name, type: "scatter", mode: "lines", ...extra });
@@ -104,6 +125,7 @@ export async function renderTest(view, idText) {
         (result.safety_events || []).map((e) => el("li", { text: typeof e === "object" ? Object.entries(e).map(([k, v]) => `${k}=${brief(v)}`).join(" ") : String(e) }))),
       result.safety_events?.length ? null : el("p", { class: "muted", text: "none" }),
     ),
+    provenanceCard(test.provenance),
   );
 
   const hist = result.timing?.lateness_histogram;

@@ -5,6 +5,7 @@ from __future__ import annotations
 from server.api import (
     agents,
     events,
+    export,
     identifications,
     records,
     session,
@@ -17,6 +18,7 @@ ROUTERS = [
     tokens.router,
     session.router,
     studies.router,
+    export.router,
     tests.router,
     records.router,
     agents.router,

@@ -27,6 +27,7 @@ from server.api.studies import verdict_of
 from server.client import ResultMeta
 from server.engine import decode_json, json_safe
 from server.models import InvalidResult, Result, TestJob
+from server.provenance import provenance_of
 
 router = APIRouter(prefix="/api/tests", tags=["tests"])
 
@@ -59,6 +60,11 @@ def _result(state: AppState, test_id: int) -> tuple[TestJob, Result | None, list
             ).scalars()
         )
         return test, result, invalid
+
+
+def _provenance(state: AppState, test_id: int) -> dict[str, Any] | None:
+    with state.db.begin_read() as conn:
+        return provenance_of(conn, test_id)
 
 
 @router.get("/{test_id}")
@@ -99,6 +105,8 @@ def get_test(test_id: DbId, _: Viewer, state: State) -> dict[str, Any]:
             }
             for row in invalid
         ],
+        # how it was run (server.provenance); null until its result is accepted
+        "provenance": _provenance(state, test_id),
     }
     if result is not None:
         out["result"] = {

@@ -142,7 +142,7 @@ def echo_rig(**kwargs: object) -> Iterator[tuple[UdpRig, EchoTarget]]:
         LIMITS,
         command_names=("target_disp", "force_command", "damper_current"),
         measurement_names=("m0", "m1", "m2", "step"),
-        step_timeout_s=0.05,
+        step_timeout_s=kwargs.pop("step_timeout_s", 0.05),
         **kwargs,
     )  # type: ignore[arg-type]
     rig.prepare(RigSetup(case="two-story", rate_hz=100, n_steps=50, seed=3))
@@ -227,7 +227,9 @@ def test_too_many_consecutive_losses_abort_with_safe_stop() -> None:
 
 
 def test_stale_packets_are_dropped() -> None:
-    with echo_rig(stale_first=True) as (rig, _):
+    # nothing is lost here, so the wait may be long: under two busy loops beside the suite the
+    # echo thread once missed the 50-ms step timeout and a measurement was held (issue 17)
+    with echo_rig(stale_first=True, step_timeout_s=2.0) as (rig, _):
         out = [rig.exchange(np.array([0.0, 0.0, 0.0]))[-1] for _ in range(6)]
     assert out == [0, 1, 2, 3, 4, 5]
     assert rig.stats["stale"] >= 5 and rig.stats["lost"] == 0

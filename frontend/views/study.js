@@ -1,9 +1,10 @@
-// Live study page: state and controls (pause deferred/immediate, resume, stop), best design,
+// Live study page: state and controls (pause deferred/immediate, resume, stop), HDF5 / MATLAB
+// archive downloads, best design,
 // objective history, particle positions, grid test matrix, queue, agents and events. It follows
 // GET /api/events (server-sent events) and re-reads only the parts an event affects; a slow
 // poll runs only while the stream is down.
 
-import { api, getToken } from "../api.js";
+import { api, download, getToken } from "../api.js";
 import { canOperate } from "../session.js";
 import { brief, confirmDialog, el, emptyNote, fmt, fmtTime, plot, plotBox, showMessage } from "../ui.js";
 import { bestObjective, statusBadge } from "./studies.js";
@@ -56,6 +57,16 @@ export async function renderStudy(view, idText) {
     stop: el("button", { id: "btn-stop", "data-testid": "btn-stop", type: "button", class: "danger", text: "Stop" }),
   };
   const controls = operate ? el("div", { id: "study-controls", "data-testid": "study-controls", class: "controls" }, Object.values(buttons)) : null;
+  // the whole study as one archive (GET /api/studies/{id}/export), for every role that reads
+  const archiveLinks = el("div", { id: "study-archive", class: "controls" },
+    [["h5", "Download HDF5"], ["mat", "Download MATLAB"]].map(([fmt, label]) => {
+      const link = el("a", { id: `download-${fmt}`, "data-testid": `download-${fmt}`, class: "button", href: `/api/studies/${id}/export?format=${fmt}`, text: label });
+      link.addEventListener("click", (event) => {
+        event.preventDefault();
+        download(`/api/studies/${id}/export?format=${fmt}`, `study-${id}.${fmt}`).catch((err) => showMessage(`Download failed: ${err.message}`));
+      });
+      return link;
+    }));
 
   const bestObjectiveText = el("span", { id: "best-objective", "data-testid": "best-objective", class: "big", text: "—" });
   const bestParams = el("span", { id: "best-params", "data-testid": "best-params" });
@@ -99,6 +110,7 @@ export async function renderStudy(view, idText) {
       title,
       el("div", { class: "meta" }, statusSlot, " ", progressText, " ", generationText, " ", streamState),
       controls,
+      archiveLinks,
       stopReason,
     ),
     el(

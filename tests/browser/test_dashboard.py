@@ -171,6 +171,15 @@ def test_create_study_from_form_runs_to_completion(
     assert "9/9" in pg.locator(f"[data-testid=study-progress-{study_id}]").inner_text()
     assert float(pg.locator(f"[data-testid=study-best-{study_id}]").inner_text()) == float(best)
 
+    # The whole study as an archive.
+    pg.goto(f"{stack.url}/#/study/{study_id}")
+    with pg.expect_download() as info:
+        pg.click("#download-h5")
+    assert info.value.suggested_filename == f"study-{study_id}.h5"
+    h5_path = artifacts / "study.h5"
+    info.value.save_as(h5_path)
+    assert h5_path.read_bytes()[:4] == b"\x89HDF"
+
     # A test page: time histories, drift limit, criteria tables, downloads.
     pg.goto(f"{stack.url}/#/study/{study_id}")
     pg.locator("[data-testid=test-row] a").first.click()

@@ -66,10 +66,16 @@ EXPORT_BATCH = 64  # test rows fetched per round trip while exporting
 
 
 def _jsonable(value: Any) -> Any:
+    """Strict-JSON form of a column value: times as ISO 8601, non-finite floats (which SQLite's
+    JSON columns can hold) as null, at any depth."""
     if isinstance(value, datetime):
         return value.isoformat()
     if isinstance(value, float) and not math.isfinite(value):
         return None
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_jsonable(v) for v in value]
     return value
 
 

@@ -17,6 +17,7 @@ import pytest
 import scipy.io
 from fastapi.testclient import TestClient
 from sqlalchemy import insert, select
+from support.channels import fake_channels
 from support.live import role_tokens, test_settings
 
 from rtho.archive import ArchiveError, channel_sha256
@@ -33,6 +34,7 @@ from server.config import Settings
 from server.db import Database
 from server.engine import Engine, IllegalTransition
 from server.models import Candidate, Provenance, Record, Result, Study, TestJob, utcnow
+from server.queue import InvalidTest
 
 UPLOADED = "u-archivetest1"
 # columns that name rows of one database (ids) or secrets; everything else must round trip
@@ -44,17 +46,11 @@ def _engine(settings: Settings) -> Engine:
     return Engine(Database(settings.url), BlobStore(settings.data_dir / "blobs"), settings)
 
 
-def _channels(params: dict[str, float], seed: int) -> Channels:
-    """Deterministic channels whose peaks depend on the design; one float32 channel."""
-    value = float(sum(params.values()))
-    t = np.arange(200) / 256.0
-    ch = Channels(dt=1 / 256)
-    ch.add("t", t, "s")
-    ch.add("ground_acc", np.sin(3 * t) * 0.5, "m/s^2")
-    ch.add("acc_base", np.sin(2 * np.pi * t) * (1.0 + value / 100.0), "m/s^2")
-    ch.add("acc_floor1", np.sin(2 * np.pi * t) * (2.0 + ((value - 50.0) / 50.0) ** 2), "m/s^2")
-    ch.add("disp_base", np.sin(2 * np.pi * t) * 0.001 * (1 + seed % 3), "m")
-    ch.add("command", (np.cos(t) * (1 + seed % 5)).astype(np.float32), "V")
+def _channels(job: dict[str, Any]) -> Channels:
+    """Channels the verdict accepts for `job`, plus one float32 channel (dtypes must survive)."""
+    ch = fake_channels(job, job["seed"])
+    t = ch.data["t"]
+    ch.add("command", (np.cos(t) * (1 + job["seed"] % 5)).astype(np.float32), "V")
     return ch
 
 
@@ -108,7 +104,7 @@ def _run_study(engine: Engine) -> int:
     agent = engine.register_agent("rig-a", "numerical", {"rig_kind": "numerical"}, None)
     n = 0
     while (job := engine.claim(agent)) is not None:
-        blob = _channels(job["params"], job["seed"]).to_npz_bytes(compact=True)
+        blob = _channels(job).to_npz_bytes(compact=True)
         meta = {
             "lease_token": job["lease_token"],
             "status": "aborted" if n == 4 else "completed",
@@ -116,7 +112,10 @@ def _run_study(engine: Engine) -> int:
             "channels_sha256": hashlib.sha256(blob).hexdigest(),
             "agent": _agent_meta("rig-a"),
         }
-        engine.upload_result(job["test_id"], engine.verify_upload(meta, blob))
+        try:
+            engine.upload_result(job["test_id"], engine.verify_upload(meta, blob))
+        except InvalidTest:  # the aborted one: kept, never scored, re-run
+            assert n == 4
         n += 1
     with engine.db.read_session() as session:
         assert session.get(Study, study_id).status == "completed"

@@ -192,10 +192,13 @@ class RTHSOptions(BaseModel):
     )
     paced: bool = False
     # the stability gate's pre-test (rtho.rths.stability; ours): excerpt length (8 s: about three
-    # cycles of the 0.4-Hz case-2 isolation mode) and amplitude (a low-level test, README)
+    # cycles of the 0.4-Hz case-2 isolation mode) and amplitude: half the test's scale, because at
+    # a quarter the MR damper stays on its stiff pre-yield branch and the pre-test over-reads the
+    # full test's interface-energy error (3.3 % at 25 %, 3.1 % at 50 %, 2.75 % over the whole test
+    # at eta = 1; bench.gate_table, README "stability gate")
     pretest_s: float = Field(default=8.0, ge=1.0, le=60.0, description="pre-test length, s")
     pretest_fraction: float = Field(
-        default=0.25, gt=0.0, le=1.0, description="pre-test amplitude, x the test's scale"
+        default=0.5, gt=0.0, le=1.0, description="pre-test amplitude, x the test's scale"
     )
     # fault injection in the simulated rigs (rtho.rths.rigs.FAULT_OPTIONS, ours); None: the
     # rig's own (an agent's rig_config may give its rig a standing fault)

@@ -315,7 +315,7 @@ def _evaluator(spec: StudySpec) -> Any:
             scale=task.scale,
             rate_hz=spec.rate_hz,
             seed=task.seed,
-            options=spec.options.model_dump(),
+            options=spec.test_options(),
         )
         result = run_test(req)
         metrics = dict(result.metrics or {})

@@ -242,6 +242,12 @@ class StudySpec(BaseModel):
         description="id of a finished study of the same case whose optimum starts this one",
     )
 
+    def test_options(self) -> dict[str, Any]:
+        """The options every test of this study runs with: the loop and rig options and the
+        study's acceptance limits, by which the gate's pre-test is judged as the server judges
+        the test itself."""
+        return {**self.options.model_dump(), "acceptance": self.acceptance.model_dump()}
+
     @model_validator(mode="after")
     def _defaults_and_names(self) -> StudySpec:
         info = CASES[self.case]

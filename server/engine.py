@@ -829,7 +829,11 @@ class Engine:
                 "case": row.case,
                 "mode": row.mode,
                 "rate_hz": int(row.spec.get("rate_hz", 1024)),
-                "options": dict(row.spec.get("options") or {}),
+                # StudySpec.test_options of the stored spec: loop options + acceptance limits
+                "options": {
+                    **dict(row.spec.get("options") or {}),
+                    "acceptance": dict(row.spec.get("acceptance") or {}),
+                },
                 "acceptance": Acceptance.model_validate(row.spec.get("acceptance") or {}),
             }
             self._study_job_fields[study_id] = known

@@ -103,3 +103,24 @@ def test_seeded_spec_rejects_wrong_variables_and_grid() -> None:
     with pytest.raises(ValueError, match="cannot be seeded"):
         seeded_spec(grid, {"cb": 50.0})
     assert set(CASES) == {"two-story", "five-story-mr"}
+
+
+def test_test_options_carry_the_studys_acceptance_to_the_gate() -> None:
+    """Every test runs with the loop options and the study's acceptance, so the gate's pre-test
+    is judged by the limits the server judges the test by."""
+    from rtho.rths.loop import _acceptance
+
+    spec = StudySpec.model_validate(
+        {
+            "name": "strict",
+            "case": "five-story-mr",
+            "mode": "rths",
+            "options": {"pretest_s": 4.0},
+            "acceptance": {"j2_max_pct": 1.5},
+        }
+    )
+    opts = spec.test_options()
+    assert opts["pretest_s"] == 4.0 and opts["acceptance"]["j2_max_pct"] == 1.5
+    request = type("Req", (), {"options": opts})()
+    assert _acceptance(request).j2_max_pct == 1.5
+    assert _acceptance(type("Req", (), {"options": {}})()).j2_max_pct == 5.0

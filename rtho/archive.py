@@ -73,11 +73,22 @@ def _dumps(value: Any) -> str:
 
 
 @dataclass
+class RefusedUpload:
+    """An upload of a test that the server's verdict refused: its `invalid_results` row (the
+    failed checks and reason, JSON-safe) and its channels, kept as measured."""
+
+    row: dict[str, Any]
+    channels: Channels | None
+    channel_sha256: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
 class ArchivedTest:
     """One test as an archive holds it.
 
     `test` and `result` are the database rows (every column, JSON-safe; `result` is None for a
-    test without one); `channels` is None without a result.
+    test without one); `channels` is None without a result; `refused` are the uploads the
+    verdict refused before (or instead of) the accepted one, oldest first.
     """
 
     __test__ = False  # not a pytest test class
@@ -87,6 +98,7 @@ class ArchivedTest:
     provenance: dict[str, Any] | None
     channels: Channels | None
     channel_sha256: dict[str, str] = field(default_factory=dict)
+    refused: list[RefusedUpload] = field(default_factory=list)
 
     @property
     def id(self) -> int:
@@ -191,6 +203,36 @@ def _h5_scalars(group: h5py.Group, values: Mapping[str, Any], unit: Callable[[st
             ds.attrs["unit"] = unit(key)
 
 
+def _h5_channels(group: h5py.Group, channels: Channels, sums: Mapping[str, str]) -> None:
+    """Channels as one dataset each, with its unit and sha256, `dt` and the order as attrs."""
+    group.attrs.update({"dt": channels.dt, "dt_unit": "s"})
+    group.attrs["order"] = _dumps(channels.names())
+    for name, values in channels.data.items():
+        # one chunk per channel (up to 4 Mi samples): a quarter faster than h5py's automatic
+        # chunks and smaller
+        packed = {
+            "chunks": (min(len(values), CHUNK_SAMPLES),),
+            "compression": "gzip",
+            "compression_opts": 1,
+            "shuffle": True,
+        }
+        ds = group.create_dataset(name, data=values, **(packed if len(values) else {}))
+        ds.attrs["unit"] = channels.units[name]
+        ds.attrs["sha256"] = sums.get(name) or channel_sha256(values)
+
+
+def _h5_read_channels(group: h5py.Group) -> tuple[Channels | None, dict[str, str]]:
+    """What `_h5_channels` wrote under `group["channels"]` (None, {} without it)."""
+    if "channels" not in group:
+        return None, {}
+    ch = group["channels"]
+    channels, sums = Channels(dt=float(ch.attrs["dt"])), {}
+    for name in json.loads(str(ch.attrs["order"])):
+        channels.add(name, ch[name][()], str(ch[name].attrs["unit"]))
+        sums[name] = str(ch[name].attrs["sha256"])
+    return channels, sums
+
+
 class H5Writer:
     """HDF5 through h5py (layout: docs/ARCHITECTURE.md, "Study archives")."""
 
@@ -254,21 +296,16 @@ class H5Writer:
         for key, value in test.verdict().items():
             verdict.attrs[key] = _dumps(value) if isinstance(value, dict | list) else value
         if test.channels is not None:
-            ch = g.create_group("channels")
-            ch.attrs.update({"dt": test.channels.dt, "dt_unit": "s"})
-            ch.attrs["order"] = _dumps(test.channels.names())
-            for name, values in test.channels.data.items():
-                # one chunk per channel (up to 4 Mi samples): a quarter faster than h5py's
-                # automatic chunks and smaller
-                packed = {
-                    "chunks": (min(len(values), CHUNK_SAMPLES),),
-                    "compression": "gzip",
-                    "compression_opts": 1,
-                    "shuffle": True,
-                }
-                ds = ch.create_dataset(name, data=values, **(packed if len(values) else {}))
-                ds.attrs["unit"] = test.channels.units[name]
-                ds.attrs["sha256"] = test.channel_sha256.get(name) or channel_sha256(values)
+            _h5_channels(g.create_group("channels"), test.channels, test.channel_sha256)
+        if test.refused:
+            refused = g.create_group("refused_uploads")
+            for i, upload in enumerate(test.refused):
+                u = refused.create_group(f"{i:03d}")
+                u.attrs["reason"] = str(upload.row.get("reason") or "")
+                u.attrs["channels_sha256"] = str(upload.row.get("blob_sha256") or "")
+                _h5_text(u, "row", upload.row)
+                if upload.channels is not None:
+                    _h5_channels(u.create_group("channels"), upload.channels, upload.channel_sha256)
 
     def close(self) -> None:
         self.f.close()
@@ -300,19 +337,18 @@ class H5Reader:
 
     def tests(self) -> Iterator[ArchivedTest]:
         for g in self.f["tests"].values():
-            channels, sums = None, {}
-            if "channels" in g:
-                ch = g["channels"]
-                channels = Channels(dt=float(ch.attrs["dt"]))
-                for name in json.loads(str(ch.attrs["order"])):
-                    channels.add(name, ch[name][()], str(ch[name].attrs["unit"]))
-                    sums[name] = str(ch[name].attrs["sha256"])
+            channels, sums = _h5_read_channels(g)
+            refused = [
+                RefusedUpload(_h5_json(u["row"]), *_h5_read_channels(u))
+                for u in (g["refused_uploads"].values() if "refused_uploads" in g else ())
+            ]
             yield ArchivedTest(
                 _h5_json(g["test_row"]),
                 _h5_json(g["result_row"]),
                 _h5_json(g["provenance"]),
                 channels,
                 sums,
+                refused,
             )
 
     def close(self) -> None:
@@ -365,6 +401,27 @@ def _cells(value: Any) -> list[Any]:
 
 def _matlab_var(test_id: int) -> str:
     return f"test_{test_id:09d}"
+
+
+def _mat_channels(channels: Channels, sums: Mapping[str, str]) -> dict[str, Any]:
+    """A test's (or refused upload's) channels as MATLAB struct fields."""
+    return {
+        "dt": channels.dt,
+        "channel_names": _matlab(channels.names()),
+        "channels": dict(channels.data),
+        "units": dict(channels.units),
+        "channel_sha256": {n: sums.get(n) or channel_sha256(v) for n, v in channels.data.items()},
+    }
+
+
+def _mat_read_channels(v: Mapping[str, Any]) -> tuple[Channels | None, dict[str, str]]:
+    """What `_mat_channels` wrote into `v` (None, {} without channels)."""
+    if "channels" not in v:
+        return None, {}
+    channels = Channels(dt=float(v["dt"]))
+    for ch in _cells(v["channel_names"]):
+        channels.add(str(ch), np.atleast_1d(v["channels"][ch]), str(v["units"][ch]))
+    return channels, {str(k): str(s) for k, s in dict(v["channel_sha256"]).items()}
 
 
 class MatWriter:
@@ -444,14 +501,22 @@ class MatWriter:
             "provenance_json": _dumps(test.provenance),
         }
         if test.channels is not None:
-            ch = test.channels
-            var["dt"] = ch.dt
-            var["channel_names"] = _matlab(ch.names())
-            var["channels"] = dict(ch.data)
-            var["units"] = dict(ch.units)
-            var["channel_sha256"] = {
-                n: test.channel_sha256.get(n) or channel_sha256(v) for n, v in ch.data.items()
-            }
+            var.update(_mat_channels(test.channels, test.channel_sha256))
+        if test.refused:
+            refused = np.empty((len(test.refused),), dtype=object)
+            for i, upload in enumerate(test.refused):
+                refused[i] = {
+                    "reason": str(upload.row.get("reason") or ""),
+                    "failed": _matlab(upload.row.get("failed") or []),
+                    "channels_sha256": str(upload.row.get("blob_sha256") or ""),
+                    "row_json": _dumps(upload.row),
+                    **(
+                        _mat_channels(upload.channels, upload.channel_sha256)
+                        if upload.channels is not None
+                        else {}
+                    ),
+                }
+            var["refused_uploads"] = refused
         self._put({_matlab_var(test.id): var})
         self.ids.append(test.id)
 
@@ -519,18 +584,18 @@ class MatReader:
     def tests(self) -> Iterator[ArchivedTest]:
         for name in _cells(self._index()["variables"]):
             v = self._load(str(name))
-            channels, sums = None, {}
-            if "channels" in v:
-                channels = Channels(dt=float(v["dt"]))
-                for ch in _cells(v["channel_names"]):
-                    channels.add(str(ch), np.atleast_1d(v["channels"][ch]), str(v["units"][ch]))
-                sums = {str(k): str(s) for k, s in dict(v["channel_sha256"]).items()}
+            channels, sums = _mat_read_channels(v)
+            refused = [
+                RefusedUpload(json.loads(u["row_json"]), *_mat_read_channels(u))
+                for u in (_cells(v["refused_uploads"]) if "refused_uploads" in v else ())
+            ]
             yield ArchivedTest(
                 json.loads(v["test_json"]),
                 json.loads(v["result_json"]),
                 json.loads(v["provenance_json"]),
                 channels,
                 sums,
+                refused,
             )
 
     def close(self) -> None:

@@ -9,7 +9,8 @@ secrets and stay behind.
 
 Import (`rtho import FILE`) recreates a finished study on this server, read-only (its status
 is terminal, so no state change is allowed; `studies.origin` says where it came from), in one
-transaction: records it needs, the study, its candidates, tests, results and provenance. Every
+transaction: records it needs, the study, its candidates, tests, results, the uploads the
+verdict refused and provenance. Every
 channel's sha256 is verified against the archive; the channels are stored in the compact NPZ
 encoding agents upload, which gives the original blob's sha256 back bit for bit when the
 original was compact (the import says for how many tests it did).
@@ -36,6 +37,7 @@ from rtho.archive import (
     ArchivedStudy,
     ArchivedTest,
     ArchiveError,
+    RefusedUpload,
     channel_sha256,
     history_columns,
     open_archive,
@@ -49,6 +51,7 @@ from server.engine import load_ground_motion
 from server.events import emit
 from server.models import (
     Candidate,
+    InvalidResult,
     Provenance,
     Record,
     Result,
@@ -60,6 +63,7 @@ from server.models import (
 
 _STUDIES, _CANDIDATES, _TESTS = Study.__table__, Candidate.__table__, TestJob.__table__
 _RESULTS, _PROV, _RECORDS = Result.__table__, Provenance.__table__, Record.__table__
+_INVALID = InvalidResult.__table__
 SECRET_COLUMNS = frozenset({"lease_token"})
 FINISHED = ("completed", "stopped", "failed")
 EXPORT_BATCH = 64  # test rows fetched per round trip while exporting
@@ -148,13 +152,27 @@ def _tests(session: Session, blobs: BlobStore, study_id: int) -> Iterator[Archiv
         .order_by(_TESTS.c.id)
         .execution_options(yield_per=EXPORT_BATCH)
     )
+    # the uploads the verdict refused are few: their rows are read up front, their channels
+    # decoded one test at a time like the accepted ones
+    refused: dict[int, list[dict[str, Any]]] = {}
+    invalid = (
+        select(_INVALID)
+        .join(_TESTS, _TESTS.c.id == _INVALID.c.test_id)
+        .where(_TESTS.c.study_id == study_id)
+        .order_by(_INVALID.c.id)
+    )
+    for r in session.execute(invalid):
+        refused.setdefault(int(r.test_id), []).append(_row(r, _INVALID))
+
+    def measured(sha: str) -> tuple[Channels, dict[str, str]]:
+        channels = Channels.from_npz_bytes(blobs.get(sha))
+        return channels, {n: channel_sha256(v) for n, v in channels.data.items()}
+
     for row in session.execute(stmt):
         result = _row(row, _RESULTS, "r_") if row._mapping["r_id"] is not None else None
-        channels, sums = None, {}
-        if result is not None:
-            channels = Channels.from_npz_bytes(blobs.get(result["blob_sha256"]))
-            sums = {n: channel_sha256(v) for n, v in channels.data.items()}
-        yield ArchivedTest(_row(row, _TESTS, "t_"), result, row.provenance, channels, sums)
+        channels, sums = measured(result["blob_sha256"]) if result is not None else (None, {})
+        uploads = [RefusedUpload(r, *measured(r["blob_sha256"])) for r in refused.get(row.t_id, [])]
+        yield ArchivedTest(_row(row, _TESTS, "t_"), result, row.provenance, channels, sums, uploads)
 
 
 def export_study(
@@ -198,18 +216,19 @@ def _insertable(table: Table, row: dict[str, Any], **override: Any) -> dict[str,
     return out
 
 
-def _verified_blob(test: ArchivedTest) -> tuple[bytes, bool]:
-    """The channels as a compact NPZ after checking every channel's sha256; True when that
-    reproduces the original blob (same sha256)."""
-    assert test.channels is not None and test.result is not None
-    for name, values in test.channels.data.items():
-        want = test.channel_sha256.get(name)
+def _verified_blob(
+    what: str, channels: Channels, sums: dict[str, str], original_sha256: str | None
+) -> tuple[bytes, bool]:
+    """The channels as a compact NPZ after checking every channel's sha256 (`what` names them
+    in the error); True when that reproduces the original blob (same sha256)."""
+    for name, values in channels.data.items():
+        want = sums.get(name)
         if want is None or channel_sha256(values) != want:
-            raise ArchiveError(f"test {test.id}: channel {name!r} fails its sha256 check")
-    if set(test.channel_sha256) != set(test.channels.data):
-        raise ArchiveError(f"test {test.id}: channels and their checksums do not match")
-    blob = test.channels.to_npz_bytes(compact=True)
-    return blob, hashlib.sha256(blob).hexdigest() == test.result["blob_sha256"]
+            raise ArchiveError(f"{what}: channel {name!r} fails its sha256 check")
+    if set(sums) != set(channels.data):
+        raise ArchiveError(f"{what}: channels and their checksums do not match")
+    blob = channels.to_npz_bytes(compact=True)
+    return blob, hashlib.sha256(blob).hexdigest() == original_sha256
 
 
 def _import_records(conn: Connection, records: Iterator[ArchivedRecord]) -> list[str]:
@@ -320,7 +339,14 @@ def import_archive(db: Database, blobs: BlobStore, path: str | Path) -> dict[str
                     raise ArchiveError(f"test {test.id}: no candidate {key} in the history")
                 blob, sha = None, None
                 if test.result is not None:
-                    blob, same = _verified_blob(test)
+                    if test.channels is None:
+                        raise ArchiveError(f"test {test.id}: a result without channels")
+                    blob, same = _verified_blob(
+                        f"test {test.id}",
+                        test.channels,
+                        test.channel_sha256,
+                        test.result.get("blob_sha256"),
+                    )
                     identical += same
                     sha = blobs.put(blob)
                 test_id = conn.execute(
@@ -337,6 +363,27 @@ def import_archive(db: Database, blobs: BlobStore, path: str | Path) -> dict[str
                     ),
                 ).scalar_one()
                 n_tests += 1
+                for i, upload in enumerate(test.refused):
+                    if upload.channels is None:
+                        raise ArchiveError(f"test {test.id}: refused upload {i} has no channels")
+                    refused_blob, _ = _verified_blob(
+                        f"test {test.id}, refused upload {i}",
+                        upload.channels,
+                        upload.channel_sha256,
+                        upload.row.get("blob_sha256"),
+                    )
+                    conn.execute(
+                        insert(_INVALID),
+                        _insertable(
+                            _INVALID,
+                            upload.row,
+                            test_id=test_id,
+                            candidate_id=candidate_ids[key],
+                            lease_token="imported",
+                            blob_sha256=blobs.put(refused_blob),
+                            bytes=len(refused_blob),
+                        ),
+                    )
                 if test.result is None:
                     continue
                 conn.execute(

@@ -33,7 +33,16 @@ from server.blobs import BlobStore
 from server.config import Settings
 from server.db import Database
 from server.engine import Engine, IllegalTransition
-from server.models import Candidate, Provenance, Record, Result, Study, TestJob, utcnow
+from server.models import (
+    Candidate,
+    InvalidResult,
+    Provenance,
+    Record,
+    Result,
+    Study,
+    TestJob,
+    utcnow,
+)
 from server.queue import InvalidTest
 
 UPLOADED = "u-archivetest1"
@@ -156,6 +165,11 @@ def _rows(db: Database, study_id: int) -> dict[str, Any]:
                 select(Result.__table__).where(Result.test_id.in_([t.id for t in tests]))
             )
         }
+        refused = s.execute(
+            select(InvalidResult.__table__)
+            .where(InvalidResult.test_id.in_([t.id for t in tests]))
+            .order_by(InvalidResult.id)
+        ).all()
         prov = {
             p.test_id: p.record
             for p in s.execute(
@@ -173,6 +187,15 @@ def _rows(db: Database, study_id: int) -> dict[str, Any]:
         ],
         "blob_sha256": [results[t.id].blob_sha256 if t.id in results else None for t in tests],
         "provenance": [prov.get(t.id) for t in tests],
+        # the uploads the verdict refused, with their test's position in the study
+        "refused": [
+            (
+                [t.id for t in tests].index(r.test_id),
+                strip(r, InvalidResult.__table__),
+            )
+            for r in refused
+        ],
+        "refused_blob_sha256": [r.blob_sha256 for r in refused],
     }
 
 
@@ -232,22 +255,24 @@ def test_round_trip_is_identical(
     before = _rows(engine.db, study)
     assert n == len(before["tests"])
     other = _engine(test_settings(other_database_url, tmp_path / "other"))
-    if True:
-        try:
-            out = import_archive(other.db, other.blobs, path)
-            assert out["tests"] == n and out["blobs_identical"] == n  # compact blobs: same bytes
-            after = _rows(other.db, out["study_id"])
-            assert after == before  # rows (metrics, verdicts, status, ...), provenance, history
-            for sha in before["blob_sha256"]:
-                assert other.blobs.get(sha) == engine.blobs.get(sha)  # channels bit for bit
-            with other.db.read_session() as s:
-                imported = s.get(Study, out["study_id"])
-                assert imported.origin["study_id"] == study and imported.status == "completed"
-                assert s.get(Record, UPLOADED) is not None  # the uploaded record came along
-            with pytest.raises(IllegalTransition):
-                other.pause(out["study_id"], "deferred")  # read-only: a finished study
-        finally:
-            other.db.dispose()
+    try:
+        out = import_archive(other.db, other.blobs, path)
+        assert out["tests"] == n and out["blobs_identical"] == n  # compact blobs: same bytes
+        after = _rows(other.db, out["study_id"])
+        # rows (metrics, verdicts, status, the refused uploads and their failed checks, ...),
+        # provenance, history
+        assert after == before
+        assert len(before["refused"]) == 1 and before["refused"][0][1]["failed"]
+        for sha in before["blob_sha256"] + before["refused_blob_sha256"]:
+            assert other.blobs.get(sha) == engine.blobs.get(sha)  # channels bit for bit
+        with other.db.read_session() as s:
+            imported = s.get(Study, out["study_id"])
+            assert imported.origin["study_id"] == study and imported.status == "completed"
+            assert s.get(Record, UPLOADED) is not None  # the uploaded record came along
+        with pytest.raises(IllegalTransition):
+            other.pause(out["study_id"], "deferred")  # read-only: a finished study
+    finally:
+        other.db.dispose()
 
 
 def test_import_refuses_tampered_channels(engine: Engine, study: int, tmp_path: Path) -> None:
@@ -296,6 +321,14 @@ def test_hdf5_layout(engine: Engine, study: int, tmp_path: Path) -> None:
             assert ch["acc_base"].attrs["sha256"] == channel_sha256(ch["acc_base"][()])
             assert verify_seal(json.loads(g["provenance"].asstr()[()]))
             assert "verdict" in g
+        # the aborted upload the verdict refused, with its checks and its channels
+        refused = [
+            u for g in groups if "refused_uploads" in g for u in g["refused_uploads"].values()
+        ]
+        assert len(refused) == len(rows["refused"]) == 1
+        row = json.loads(refused[0]["row"].asstr()[()])
+        assert "safety" in [c["check"] for c in row["failed"]] and refused[0].attrs["reason"]
+        assert refused[0]["channels/disp_base"].attrs["unit"] == "m"
 
 
 def test_matlab_layout(engine: Engine, study: int, tmp_path: Path) -> None:
@@ -322,6 +355,10 @@ def test_matlab_layout(engine: Engine, study: int, tmp_path: Path) -> None:
         assert v["channel_sha256"]["acc_base"] == channel_sha256(v["channels"]["acc_base"])
         assert v["provenance"]["agent"]["name"] == "rig-a"
         assert verify_seal(json.loads(v["provenance_json"]))
+    refused = [m[n]["refused_uploads"] for n in names if "refused_uploads" in m[n]]
+    assert len(refused) == 1  # one cell: loadmat gives the struct itself
+    assert "safety" in [c["check"] for c in json.loads(refused[0]["row_json"])["failed"]]
+    assert refused[0]["units"]["disp_base"] == "m" and refused[0]["reason"]
     rec = m[m["test_index"]["records"][0]]
     assert rec["unit"] == "m/s^2" and rec["id"] == "LA02-standin"
 

@@ -175,8 +175,10 @@ def demo(
         spec = dict(DEMO_SPEC, mode=mode)
         study = client.create_study(spec)
         study_id = study["id"]
-        dashboard = f"{url}/#/studies/{study_id}?token={operator_token}"
-        click.echo(f"dashboard: {dashboard}")
+        # the dashboard never reads a token from its URL (a secret there ends up in histories
+        # and logs): the operator signs in with the token printed here
+        dashboard = f"{url}/#/study/{study_id}"
+        click.echo(f"dashboard: {dashboard} (sign in with the operator token)")
         click.echo(f"operator token: {operator_token}")
         click.echo(f"logs: {logs}")
         if browser:

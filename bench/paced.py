@@ -181,7 +181,17 @@ def paced_once(case: str, seconds: float, mode: str) -> tuple[dict[str, Any], np
 
     params, scale = CASES[case]
     settings = RealtimeSettings(mode="best-effort") if mode == "on" else None
-    request = TestRequest(case, "rths", params, padded_record(seconds), scale, RATE_HZ, paced=True)
+    # the stability gate's pre-test is not what this measures (and would run paced too)
+    request = TestRequest(
+        case,
+        "rths",
+        params,
+        padded_record(seconds),
+        scale,
+        RATE_HZ,
+        paced=True,
+        options={"gate": False},
+    )
     with _LatenessTap() as tap:
         res = run_test(request, pacing=pacing_for(settings))
     if res.status != "completed" or tap.last is None:

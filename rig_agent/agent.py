@@ -5,7 +5,8 @@ One `Agent` drives one rig (simulated plant, numerical model or a hardware targe
 1. register with the server (name, rig kind, capabilities incl. limits);
 2. deliver whatever is still in the durable outbox (results of earlier tests, also from before a
    restart), before claiming anything new (`rig_agent.delivery`);
-3. claim one test (backing off with jitter when there is no work or the server is unreachable);
+3. claim one test (backing off with jitter when there is no work or the server is unreachable;
+   a claim whose answer was lost is repeated with its claim key and brings the same job);
 4. prepare it: the record is in the job; the plant identification is the server's latest for the
    rig kind with the job's specimen (case id and definition fingerprint), or is measured on the
    rig (`rtho.rths.identification.identify`) and uploaded;
@@ -139,6 +140,7 @@ class Agent(OutboxDelivery, Preparation):
         self.client = self._new_client()
         self.agent_id: int | None = None
         self._next_job: ClaimedTest | None = None  # claimed with the last upload, not started yet
+        self._claim_key: str | None = None  # an unanswered claim's key (OutboxDelivery.claim_key)
         self.rig: Any = None
         self.tests_run = 0
         self.failures = 0  # tests that could not run here (rig fault, preparation error)
@@ -394,7 +396,10 @@ class Agent(OutboxDelivery, Preparation):
             assert self.agent_id is not None
             if job is None:
                 asked = time.monotonic()
-                job = self.client.claim(self.agent_id, wait_s=self.claim_wait_s)
+                job = self.client.claim(
+                    self.agent_id, wait_s=self.claim_wait_s, claim_key=self.claim_key()
+                )
+                self._claim_key = None  # answered
                 waited = time.monotonic() - asked
         except (httpx.TransportError, ApiError) as exc:
             if isinstance(exc, ApiError) and exc.status in (401, 403):

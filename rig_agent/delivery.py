@@ -3,7 +3,9 @@
 `OutboxDelivery` is the part of `rig_agent.agent.Agent` that talks to the server about finished
 tests. The upload of the outbox's last result also asks for the next test (`claim_next`), so one
 round trip delivers a result and claims the next job; it never asks while another result is
-still undelivered, nor when the agent is shutting down or done. A transient answer (server
+still undelivered, nor when the agent is shutting down or done. Every claim carries a claim key
+(`claim_key`) that is repeated until a claim is answered, so an answer lost on the wire brings
+the same job on the retry instead of leaving it held until its lease runs out. A transient answer (server
 unreachable, 5xx, 408/425/429, a 401/403 up to MAX_AUTH_RETRIES times) keeps the entry for later;
 any other refusal moves it to outbox/rejected/ (a validity verdict's 422 is logged with its checks).
 """
@@ -20,7 +22,7 @@ import httpx
 
 from rig_agent.outbox import Outbox, OutboxEntry
 from rig_agent.stop import Shutdown
-from rtho_client import ApiError, ClaimedTest, RthoClient
+from rtho_client import ApiError, ClaimedTest, RthoClient, new_claim_key
 
 #: HTTP answers after which a delivery is retried later (server busy, auth being fixed, ...);
 #: any other 4xx is final (stale lease, test gone) and the entry goes to outbox/rejected/.
@@ -71,6 +73,13 @@ class OutboxDelivery(ABC):
     agent_id: int | None
     shutdown: Shutdown
     _next_job: ClaimedTest | None  # claimed with the last upload, not started yet
+    _claim_key: str | None  # the key of a claim not answered yet (repeated until it is)
+
+    def claim_key(self) -> str:
+        """The key of the next claim: the unanswered claim's again, or a fresh one."""
+        if self._claim_key is None:
+            self._claim_key = new_claim_key()
+        return self._claim_key
 
     @abstractmethod
     def _done(self) -> bool:
@@ -92,8 +101,9 @@ class OutboxDelivery(ABC):
             if last and self._may_claim_with_upload():
                 assert self.agent_id is not None
                 answer, self._next_job = self.client.upload_and_claim(
-                    test_id, meta, npz, self.agent_id
+                    test_id, meta, npz, self.agent_id, self.claim_key()
                 )
+                self._claim_key = None  # answered
                 if answer.get("claim_error"):
                     self.log.warning("next test not claimed: %s", answer["claim_error"])
             else:

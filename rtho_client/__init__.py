@@ -9,7 +9,15 @@ enforces it). The server imports `rtho_client.wire` for its request and answer m
 
 from __future__ import annotations
 
-from rtho_client.client import ApiError, RthoClient
+from rtho_client.client import ApiError, RthoClient, new_claim_key
 from rtho_client.wire import ClaimedTest, HeartbeatReply, RecordRef, ResultMeta
 
-__all__ = ["ApiError", "ClaimedTest", "HeartbeatReply", "RecordRef", "ResultMeta", "RthoClient"]
+__all__ = [
+    "ApiError",
+    "ClaimedTest",
+    "HeartbeatReply",
+    "RecordRef",
+    "ResultMeta",
+    "RthoClient",
+    "new_claim_key",
+]

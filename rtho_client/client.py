@@ -19,6 +19,7 @@ from __future__ import annotations
 import array
 import hashlib
 import json
+import secrets
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,6 +38,12 @@ from rtho_client.wire import (
     ResultAccepted,
     ResultMeta,
 )
+
+
+def new_claim_key() -> str:
+    """A fresh claim key (22 URL-safe characters, 128 random bits): send it with a claim and
+    repeat it until the claim is answered, so an answer lost on the wire is not a lost test."""
+    return secrets.token_urlsafe(16)
 
 
 class ApiError(Exception):
@@ -211,12 +218,18 @@ class RthoClient:
         answer = self._json("POST", "/api/agents/register", json=body)
         return Registered.model_validate(answer).agent_id
 
-    def claim(self, agent_id: int, wait_s: float = 0.0) -> ClaimedTest | None:
+    def claim(
+        self, agent_id: int, wait_s: float = 0.0, claim_key: str | None = None
+    ) -> ClaimedTest | None:
         """POST /api/agents/{id}/claim: the next job for this agent's rig kind, or None (204).
 
-        With `wait_s` the server holds the answer up to that long until a test is queued.
+        With `wait_s` the server holds the answer up to that long until a test is queued. With
+        `claim_key` (`new_claim_key`), a repeat after an answer lost on the wire gets the job
+        that claim handed out instead of another.
         """
-        params = {"wait": wait_s} if wait_s > 0 else None
+        params: dict[str, Any] = {"wait": wait_s} if wait_s > 0 else {}
+        if claim_key is not None:
+            params["claim_key"] = claim_key
         response = self._request("POST", f"/api/agents/{agent_id}/claim", params=params)
         if response.status_code == 204:
             return None
@@ -278,18 +291,24 @@ class RthoClient:
         Fills `channels_sha256` when missing. A repeated identical upload answers 200 with
         `"duplicate": true`; a stale lease token raises ApiError(409).
         """
-        return self._upload(test_id, meta, npz_bytes, None)
+        return self._upload(test_id, meta, npz_bytes, None, None)
 
     def upload_and_claim(
-        self, test_id: int, meta: ResultMeta | dict[str, Any], npz_bytes: bytes, agent_id: int
+        self,
+        test_id: int,
+        meta: ResultMeta | dict[str, Any],
+        npz_bytes: bytes,
+        agent_id: int,
+        claim_key: str | None = None,
     ) -> tuple[dict[str, Any], ClaimedTest | None]:
         """POST /api/tests/{id}/result?claim_next={agent_id}: deliver a result and, in the same
         round trip, claim the agent's next job (claim's rules) → (answer, ClaimedTest or None).
 
         None: no test is queued for the agent now, the upload was a duplicate, or the claim
-        was refused (`answer["claim_error"]`); claim normally then.
+        was refused (`answer["claim_error"]`); claim normally then. A repeat with the same
+        `claim_key` (the answer was lost) answers with the job the first upload claimed.
         """
-        answer = self._upload(test_id, meta, npz_bytes, agent_id)
+        answer = self._upload(test_id, meta, npz_bytes, agent_id, claim_key)
         job = answer.pop("next", None)
         return answer, (self._job(job) if job else None)
 
@@ -299,12 +318,17 @@ class RthoClient:
         meta: ResultMeta | dict[str, Any],
         npz_bytes: bytes,
         claim_next: int | None,
+        claim_key: str | None,
     ) -> dict[str, Any]:
         data = to_json(meta.model_dump() if isinstance(meta, ResultMeta) else dict(meta))
         if not data.get("channels_sha256"):
             data["channels_sha256"] = hashlib.sha256(npz_bytes).hexdigest()
         files = {"channels": ("channels.npz", npz_bytes, "application/octet-stream")}
-        params = {"claim_next": claim_next} if claim_next is not None else None
+        params: dict[str, Any] = {}
+        if claim_next is not None:
+            params["claim_next"] = claim_next
+            if claim_key is not None:
+                params["claim_key"] = claim_key
         answer = self._json(
             "POST",
             f"/api/tests/{test_id}/result",

@@ -173,23 +173,37 @@ class Dispatch:
 
     # -- claims ---------------------------------------------------------------------------------
 
-    def claim(self, agent_id: int, user_id: int | None = None) -> dict[str, Any] | None:
-        """Hand the agent its next job (the payload of docs/ARCHITECTURE.md), or None."""
+    def claim(
+        self, agent_id: int, user_id: int | None = None, claim_key: str | None = None
+    ) -> dict[str, Any] | None:
+        """Hand the agent its next job (the payload of docs/ARCHITECTURE.md), or None.
+
+        With `claim_key`, a repeat of a claim whose answer was lost answers with the same job
+        (`claim_in`)."""
         with self.db.begin() as conn:
             if not self.db.sqlite:
                 # A claim is not a measurement: if PostgreSQL crashes before this commit
                 # reaches disk, the test is simply still queued and the holder's upload is
                 # refused as stale, so the claim need not wait for the WAL flush.
                 conn.exec_driver_sql("SET LOCAL synchronous_commit TO OFF")
-            job = self.claim_in(conn, agent_id, user_id)
+            job = self.claim_in(conn, agent_id, user_id, claim_key)
         if job is not None:
             self.bus.notify()
         return job
 
     def claim_in(
-        self, conn: Connection, agent_id: int, user_id: int | None
+        self,
+        conn: Connection,
+        agent_id: int,
+        user_id: int | None,
+        claim_key: str | None = None,
+        new: bool = True,
     ) -> dict[str, Any] | None:
-        """The claim inside the caller's transaction; NotFound / NotYours change nothing."""
+        """The claim inside the caller's transaction; NotFound / NotYours change nothing.
+
+        With `claim_key`: the test the agent still holds from a claim with that key comes back
+        as it was handed out (same token, lease extended: `queue.reclaim`); otherwise a new
+        claim records the key. `new=False` only repeats (an upload answered as a duplicate)."""
         # the agent's heartbeat, its owner and rig kind in one statement (only its own agent
         # for an agent token)
         agent = storage.agent_beat(conn, agent_id, user_id, utcnow())
@@ -198,23 +212,32 @@ class Dispatch:
                 raise NotYours(f"agent {agent_id} belongs to another token")
             raise NotFound(f"agent {agent_id} not found; register first")
         rig_kind = agent.rig_kind
-        claimed = queue.claim(
-            conn, agent_id, rig_kind, self.settings.lease_seconds, postgres=not self.db.sqlite
-        )
+        lease_s = self.settings.lease_seconds
+        claimed = None
+        if claim_key is not None:
+            claimed = queue.reclaim(conn, agent_id, claim_key, lease_s)
+        if claimed is None and new:
+            postgres = not self.db.sqlite
+            claimed = queue.claim(conn, agent_id, rig_kind, lease_s, postgres, claim_key)
+            if claimed is not None:
+                emit(
+                    conn,
+                    "test.claimed",
+                    claimed.study_id,
+                    {
+                        "test_id": claimed.test_id,
+                        "agent_id": agent_id,
+                        "attempt": claimed.attempt,
+                    },
+                )
         if claimed is None:
             return None
         fields = self.job_fields(conn, claimed.study_id)
         record = self.record_samples(claimed.record_id)  # cached; records never change
-        emit(
-            conn,
-            "test.claimed",
-            claimed.study_id,
-            {"test_id": claimed.test_id, "agent_id": agent_id, "attempt": claimed.attempt},
-        )
         return {
             "test_id": claimed.test_id,
             "lease_token": claimed.lease_token,
-            "lease_seconds": self.settings.lease_seconds,
+            "lease_seconds": lease_s,
             "lease_expires_at": claimed.lease_expires_at.isoformat(),
             "study_id": claimed.study_id,
             "case": fields["case"],
@@ -233,10 +256,12 @@ class Dispatch:
             "case_definition": fields["case_definition"],
         }
 
-    def claim_after(self, agent_id: int, user_id: int | None) -> dict[str, Any]:
+    def claim_after(
+        self, agent_id: int, user_id: int | None, claim_key: str | None = None
+    ) -> dict[str, Any]:
         """`claim` for an upload that asked for its next job: {"next"} (+ "claim_error")."""
         try:
-            return {"next": self.claim(agent_id, user_id)}
+            return {"next": self.claim(agent_id, user_id, claim_key)}
         except DomainError as exc:  # it changed nothing
             return {"next": None, "claim_error": str(exc)}
 

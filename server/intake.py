@@ -103,10 +103,12 @@ class Intake:
         blob: bytes,
         user_id: int | None = None,
         claim_next: int | None = None,
+        claim_key: str | None = None,
     ) -> dict[str, Any]:
         """`check`, `verify` then `accept` (the API's path: one worker-thread hop)."""
         budget = self.check(test_id, str(meta.get("lease_token") or ""), user_id)
-        return self.accept(test_id, self.verify(meta, blob, budget), user_id, claim_next)
+        upload = self.verify(meta, blob, budget)
+        return self.accept(test_id, upload, user_id, claim_next, claim_key)
 
     def check(self, test_id: int, lease_token: str, user_id: int | None) -> int:
         """Refuse an upload that could not be accepted (NotFound / NotYours / LeaseError) before
@@ -225,6 +227,7 @@ class Intake:
         upload: Upload,
         user_id: int | None = None,
         claim_next: int | None = None,
+        claim_key: str | None = None,
     ) -> dict[str, Any]:
         """Accept a verified upload once, then advance the study if it finished the generation.
 
@@ -236,7 +239,9 @@ class Intake:
         `claim_next` (an agent id): a newly accepted result also claims that agent's next job,
         with `Dispatch.claim`'s rules, in the same transaction (or, when this upload completed
         the generation, right after the study advanced); the answer then carries `next` (the
-        job or None). A duplicate never claims. A refused claim (another token's or an unknown
+        job or None), with `claim_key` recorded (`Dispatch.claim_in`). A duplicate never claims
+        a new test, but with the `claim_key` of the first upload it answers with the job that
+        upload claimed (its answer was lost). A refused claim (another token's or an unknown
         agent) leaves the accepted result as it is: `next` is None and `claim_error` says why.
         """
         token = str(upload.meta.get("lease_token") or "")
@@ -248,7 +253,7 @@ class Intake:
                 "duplicate": False,
             }
             if claim_next is not None:
-                out.update(dispatch.claim_after(claim_next, user_id))
+                out.update(dispatch.claim_after(claim_next, user_id, claim_key))
             return out
         row, verdict = self.judge(test_id, upload)
         if upload.sha256 is not None:
@@ -298,11 +303,11 @@ class Intake:
                         "safety_events": list(upload.meta.get("safety_events") or [])[:20],
                     },
                 )
-                if claim_next is not None:
-                    try:
-                        job = dispatch.claim_in(conn, claim_next, user_id)
-                    except DomainError as exc:  # it changed nothing
-                        claim_error = str(exc)
+            if claim_next is not None and (claim_key is not None or not duplicate):
+                try:
+                    job = dispatch.claim_in(conn, claim_next, user_id, claim_key, new=not duplicate)
+                except DomainError as exc:  # it changed nothing
+                    claim_error = str(exc)
             # SQLite serialises writers, so this transaction sees every other finished test
             # and can tell whether the generation is complete; PostgreSQL looks after commit
             due = self.lifecycle.due(conn, test.study_id) if self.db.sqlite else None
@@ -317,7 +322,8 @@ class Intake:
         self.bus.notify()
         if claim_next is not None:
             if job is None and claim_error is None and advanced and not duplicate:
-                return {**out, **dispatch.claim_after(claim_next, user_id)}  # the new generation
+                # the new generation
+                return {**out, **dispatch.claim_after(claim_next, user_id, claim_key)}
             out["next"] = job
             if claim_error is not None:
                 out["claim_error"] = claim_error

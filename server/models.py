@@ -176,7 +176,10 @@ class RthsTest(Base):
     """One test (the queue's job): a candidate under one record, run by one rig agent."""
 
     __tablename__ = "tests"
-    __table_args__ = (Index("ix_tests_claim", "status", "rig_kind", "id"),)
+    __table_args__ = (
+        Index("ix_tests_claim", "status", "rig_kind", "id"),
+        Index("ix_tests_claim_key", "agent_id", "claim_key"),
+    )
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
     candidate_id: Mapped[int] = mapped_column(
@@ -196,6 +199,8 @@ class RthsTest(Base):
         ForeignKey("agents.id", ondelete="SET NULL"), nullable=True
     )
     lease_token: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    # the agent's key of the claim that holds the lease (server.queue.reclaim), or NULL
+    claim_key: Mapped[str | None] = mapped_column(String(64), nullable=True)
     lease_expires_at: Mapped[datetime | None] = mapped_column(nullable=True)
     claimed_at: Mapped[datetime | None] = mapped_column(nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(nullable=True)

@@ -9,6 +9,10 @@ Delivery is at least once, accounting exactly once:
   Only tests of the agent's rig kind whose study is `running` are handed out.
 - Each claim issues a fresh random lease token and an expiry (`lease_seconds` from now, server
   UTC clock). `heartbeat` extends it only for the current token.
+- A claim may carry the agent's claim key. Its answer can be lost on the wire after the commit
+  (a cut link); the agent then repeats the claim with the same key and `reclaim` answers with
+  the claim that key made (same test, same token, lease extended), so the test is neither held
+  by nobody until its lease runs out nor claimed twice.
 - A result is stored once, only with the current token (`store_result`, on the test row
   read by `lock_for_result` under its row lock); the same upload again (same token, same
   sha256) is answered as a success without a second copy; any other token is stale
@@ -87,10 +91,16 @@ def _claim_statement(postgres: bool) -> Any:
         status=CLAIMED,
         agent_id=bindparam("agent"),
         lease_token=bindparam("token"),
+        claim_key=bindparam("key"),
         lease_expires_at=bindparam("expires"),
         claimed_at=bindparam("now"),
         attempts=tests.c.attempts + 1,
-    ).returning(
+    ).returning(*_job_columns(tests))
+
+
+def _job_columns(tests: Any) -> tuple[Any, ...]:
+    """The claimed row's job fields, in `Claim`'s order after its token and expiry."""
+    return (
         tests.c.id,
         tests.c.attempts,
         tests.c.study_id,
@@ -104,7 +114,23 @@ def _claim_statement(postgres: bool) -> Any:
     )
 
 
+def _reclaim_statement() -> Any:
+    """The repeat of a keyed claim: extend the lease of the agent's test claimed with that key."""
+    tests = table_of(RthsTest)
+    return (
+        update(tests)
+        .where(
+            tests.c.agent_id == bindparam("agent"),
+            tests.c.claim_key == bindparam("key"),
+            tests.c.status == CLAIMED,
+        )
+        .values(lease_expires_at=bindparam("expires"))
+        .returning(tests.c.lease_token, *_job_columns(tests))
+    )
+
+
 _CLAIM = {False: _claim_statement(False), True: _claim_statement(True)}
+_RECLAIM = _reclaim_statement()
 _TESTS, _AGENTS, _RESULTS = table_of(RthsTest), table_of(Agent), table_of(Result)
 _INSERT_RESULT = insert(_RESULTS)
 # The upload's row read: the test under its row lock (PostgreSQL FOR UPDATE OF tests; SQLite's
@@ -148,19 +174,44 @@ _MARK_COMPLETED = (
 
 
 def claim(
-    conn: Connection, agent_id: int, rig_kind: str, lease_seconds: float, postgres: bool
+    conn: Connection,
+    agent_id: int,
+    rig_kind: str,
+    lease_seconds: float,
+    postgres: bool,
+    claim_key: str | None = None,
 ) -> Claim | None:
-    """Atomically claim the oldest queued test of `rig_kind` in a running study (or None).
+    """Atomically claim the oldest queued test of `rig_kind` in a running study (or None),
+    recording the agent's `claim_key` with the lease.
 
     The caller checked the agent (server.dispatch.Dispatch.claim also records its heartbeat).
     """
     now = utcnow()
     token = secrets.token_urlsafe(24)
     expires = now + timedelta(seconds=lease_seconds)
-    params = {"kind": rig_kind, "agent": agent_id, "token": token, "expires": expires, "now": now}
+    params = {
+        "kind": rig_kind,
+        "agent": agent_id,
+        "token": token,
+        "key": claim_key,
+        "expires": expires,
+        "now": now,
+    }
     row = conn.execute(_CLAIM[postgres], params).first()
-    if row is None:
-        return None
+    return None if row is None else _claim_of(token, expires, row)
+
+
+def reclaim(conn: Connection, agent_id: int, claim_key: str, lease_seconds: float) -> Claim | None:
+    """The test this agent still holds from its claim with `claim_key`, its lease extended
+    (the same token), or None when that claim is no longer held (or was never made)."""
+    expires = utcnow() + timedelta(seconds=lease_seconds)
+    params = {"agent": agent_id, "key": claim_key, "expires": expires}
+    row = conn.execute(_RECLAIM, params).first()
+    return None if row is None else _claim_of(row[0], expires, row[1:])
+
+
+def _claim_of(token: str, expires: datetime, row: Any) -> Claim:
+    """A Claim from the `_job_columns` of a claimed row."""
     return Claim(
         test_id=row[0],
         lease_token=token,

@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 
 from rtho_client import wire
 from rtho_client.wire import RegisterBody
-from server.api.deps import AgentPrincipal, DbId, State, Viewer
+from server.api.deps import AgentPrincipal, ClaimKey, DbId, State, Viewer
 from server.api.responses import AUTH, WRITE, errors
 from server.models import Agent
 
@@ -67,6 +67,7 @@ async def claim(
     principal: AgentPrincipal,
     state: State,
     wait: Annotated[float, Query(ge=0.0, le=10.0, description="long-poll up to this many s")] = 0,
+    claim_key: ClaimKey = None,
 ) -> dict[str, Any] | Response:
     """The next test for this agent's rig kind (200), or 204 when there is none.
 
@@ -75,16 +76,19 @@ async def claim(
     polling. It wakes on this process's commits and looks every 0.25 s for other processes'.
 
     A claim whose agent hung up before the answer is taken back at once (`release_unsent`),
-    so no test is ever held by nobody until its lease runs out.
+    so no test is ever held by nobody until its lease runs out. An answer lost after it left
+    (a cut link) is why `claim_key` exists: the agent repeats the claim with the same key and
+    gets the same job back.
     """
     deadline = time.monotonic() + wait
-    job = await run_in_threadpool(state.dispatch.claim, agent_id, principal.user_id)
+    user = principal.user_id
+    job = await run_in_threadpool(state.dispatch.claim, agent_id, user, claim_key)
     while job is None and (left := deadline - time.monotonic()) > 0:
         await state.bus.wait(min(CLAIM_POLL_S, left))
         if await request.is_disconnected():
             return Response(status_code=204)  # nobody to hand a test to
         if await run_in_threadpool(state.dispatch.has_work, agent_id):
-            job = await run_in_threadpool(state.dispatch.claim, agent_id, principal.user_id)
+            job = await run_in_threadpool(state.dispatch.claim, agent_id, user, claim_key)
     if job is None:
         return Response(status_code=204)
     if await request.is_disconnected():

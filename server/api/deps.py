@@ -239,6 +239,18 @@ def field_error(
 MAX_ID = 2**31 - 1
 DbId = Annotated[int, PathParam(ge=1, le=MAX_ID)]
 DbIdQuery = Annotated[int | None, Query(ge=1, le=MAX_ID)]
+#: the agent's key of one claim (it repeats a claim whose answer it never got with the same key,
+#: and gets the same job back: server.queue.reclaim); 16-64 URL-safe characters
+ClaimKey = Annotated[
+    str | None,
+    Query(
+        min_length=16,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_-]+$",
+        description="the agent's key of this claim: a repeat with the same key answers with "
+        "the job that claim handed out (same test, same lease token) instead of another",
+    ),
+]
 
 State = Annotated[AppState, Depends(get_state)]
 Viewer = Annotated[Principal, Depends(require("viewer"))]

@@ -21,6 +21,7 @@ from server.api.deps import (
     MAX_ID,
     AgentPrincipal,
     AppState,
+    ClaimKey,
     DbId,
     State,
     Viewer,
@@ -205,12 +206,14 @@ async def result(
             ge=1, le=MAX_ID, description="an agent id: a newly accepted result claims its next job"
         ),
     ] = None,
+    claim_key: ClaimKey = None,
 ) -> dict[str, Any]:
     """Upload a result: checksum verified, metrics recomputed, accepted once per lease.
 
     With `claim_next=<agent id>` the answer also carries `next`: that agent's next job (the
     claim endpoint's payload and rules) or null, so one round trip delivers a result and
-    hands out the next test. A duplicate upload never claims.
+    hands out the next test. A duplicate upload never claims; with the `claim_key` of the
+    upload whose answer was lost it answers with the job that upload claimed.
     """
     try:
         raw_meta = json.loads(meta)
@@ -229,4 +232,5 @@ async def result(
         blob,
         principal.user_id,
         claim_next,
+        claim_key,
     )

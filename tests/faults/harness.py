@@ -228,7 +228,10 @@ class TcpProxy:
     - paused: connections stay open and new ones are accepted, but no byte is forwarded in
       either direction until `restore` (a hung link; requests time out or complete late);
     - cut: every open connection is closed (the peer sees a reset / EOF) and new connections are
-      closed as soon as they are accepted (the link is down).
+      closed as soon as they are accepted (the link is down);
+    - `lose_answer(marker)`: the next request whose bytes contain `marker` reaches the server,
+      but its connection is closed when the answer comes back (the answer is lost on the wire
+      after the server acted on the request); `answers_lost` counts them.
     """
 
     def __init__(self, upstream_port: int) -> None:
@@ -245,11 +248,17 @@ class TcpProxy:
         self._conns: list[socket.socket] = []
         self.accepted = 0
         self.refused = 0
+        self._lose: bytes | None = None
+        self.answers_lost = 0
         self._thread = threading.Thread(target=self._accept_loop, name="proxy", daemon=True)
         self._thread.start()
 
     def pause(self) -> None:
         self._flowing.clear()
+
+    def lose_answer(self, marker: bytes) -> None:
+        with self._lock:
+            self._lose = marker
 
     def cut(self) -> None:
         with self._lock:
@@ -298,16 +307,28 @@ class TcpProxy:
             self.accepted += 1
             with self._lock:
                 self._conns += [client, upstream]
-            for src, dst in ((client, upstream), (upstream, client)):
-                threading.Thread(target=self._pump, args=(src, dst), daemon=True).start()
+            doomed = threading.Event()  # this connection's next answer is to be lost
+            for src, dst, up in ((client, upstream, True), (upstream, client, False)):
+                args = (src, dst, doomed, up)
+                threading.Thread(target=self._pump, args=args, daemon=True).start()
 
-    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+    def _pump(
+        self, src: socket.socket, dst: socket.socket, doomed: threading.Event, up: bool
+    ) -> None:
         try:
             while True:
                 data = src.recv(65536)
                 if not data:
                     break
                 self._flowing.wait()  # held while paused
+                if up:
+                    with self._lock:
+                        if self._lose is not None and self._lose in data:
+                            self._lose = None
+                            doomed.set()
+                elif doomed.is_set():
+                    self.answers_lost += 1
+                    break  # the server answered; the client never sees it
                 dst.sendall(data)
         except OSError:
             pass

@@ -279,6 +279,38 @@ def test_link_cut_and_hung_results_delivered_after(lab: Lab) -> None:
         proxy.close()
 
 
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # the link, not the DB
+@pytest.mark.parametrize("lab", [60.0], indirect=True)
+def test_a_claim_whose_answer_is_lost_is_repeated_not_left_to_its_lease(lab: Lab) -> None:
+    """The server commits a claim and its answer is lost on the wire: the agent repeats the
+    claim with its key and runs that same test at once, on its first attempt, long before the
+    60-s lease would have re-queued it; the study completes, every test counted once."""
+    spec = study_spec(lab.record_id, seed=23, iterations=2)
+    expected = reference_run(spec, lab.csv_path)
+    study_id = int(lab.op.create_study(spec)["id"])
+    proxy = TcpProxy(lab.server.port)
+    try:
+        proxy.lose_answer(b"/claim")
+        started = time.monotonic()
+        agent = lab.agent("lossy", url=proxy.url)
+        wait_for(lambda: proxy.answers_lost == 1, 60, "a claim's answer to be lost")
+        lost = _claimed_by(lab.op, study_id, "lossy")
+        assert lost is not None  # the server did claim it for the agent
+        wait_for(
+            lambda: f"claimed test {lost['id']} of study" in agent.text(),
+            20,
+            "the agent to get that test on its retry",
+        )
+        _finish(lab, study_id)
+        assert time.monotonic() - started < 60.0  # never waited for the lease to run out
+        assert_counted_once(lab.op, study_id, expected, lab.server.database_url)
+        test = next(t for t in lab.op.tests(study_id) if t["id"] == lost["id"])
+        assert test["attempts"] == 1, test  # the repeat was the same claim, not another
+        assert agent.text().count(f"claimed test {lost['id']} of study") == 1
+    finally:
+        proxy.close()
+
+
 # -- 5. everything at once on PostgreSQL ----------------------------------------------------------
 
 OUTAGE_S = 30.0  # issue 17: the server down for 30 s

@@ -36,9 +36,7 @@ def test_upgrade_matches_models(database_url: str) -> None:
     try:
         with engine.connect() as conn:
             context = MigrationContext.configure(conn, opts={"compare_type": True})
-            assert (
-                context.get_current_revision() == head_revision() == "0008_identification_specimen"
-            )
+            assert context.get_current_revision() == head_revision() == "0009_claim_key"
             diffs = compare_metadata(context, Base.metadata)
         assert diffs == []
         check_schema(engine, database_url)

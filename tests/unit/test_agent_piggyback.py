@@ -149,3 +149,46 @@ def _form(request: httpx.Request) -> list[tuple[str, str]]:
         if b'name="meta"' in head:
             out.append(("meta", body.rstrip(b"\r\n").decode()))
     return out
+
+
+def test_a_claim_whose_answer_was_lost_is_repeated_with_its_key(tmp_path: Path) -> None:
+    """The link drops the first claim's answer: the retry carries the same key; the next claim
+    (after an answer) a fresh one."""
+    keys: list[str | None] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        if request.url.path == "/api/agents/register":
+            return httpx.Response(200, json={"agent_id": 4})
+        keys.append(request.url.params.get("claim_key"))
+        if len(keys) == 1:
+            raise httpx.ReadError("connection reset while the answer was on the wire")
+        return httpx.Response(204)
+
+    agent = mock_agent(tmp_path, handler, rig_factory=lambda _: None, exit_when_idle_s=0.4)
+    agent.idle_backoff = Backoff(base_s=0.05, max_s=0.1)
+    agent.error_backoff = Backoff(base_s=0.05, max_s=0.1)
+    assert agent.run() == 0
+    assert len(keys) >= 3 and all(k is not None and len(k) >= 16 for k in keys)
+    assert keys[1] == keys[0]  # the repeat of the unanswered claim
+    assert keys[2] != keys[1]  # answered (204): the next claim is a new one
+
+
+def test_an_upload_and_claim_whose_answer_was_lost_repeats_its_key(tmp_path: Path) -> None:
+    keys: list[tuple[str | None, str | None]] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        keys.append((_claim_next(request), request.url.params.get("claim_key")))
+        if len(keys) == 1:
+            raise httpx.ReadError("connection reset while the answer was on the wire")
+        return httpx.Response(
+            200, json={"test_id": 7, "status": "completed", "duplicate": True, "next": _job(8)}
+        )
+
+    agent = mock_agent(tmp_path, handler, rig_factory=lambda _: None)
+    agent.agent_id = 4
+    agent.outbox.put_result(7, "lease-7", {"status": "completed"}, tiny_npz())
+    assert agent.flush_outbox() is False  # kept in the outbox
+    assert agent.flush_outbox() is True
+    assert keys[0] == keys[1] and keys[0][0] == "4" and keys[0][1] is not None
+    assert agent._next_job is not None and agent._next_job.test_id == 8
+    assert agent._claim_key is None  # answered: the next claim gets a fresh key

@@ -37,19 +37,20 @@ def rig_kinds() -> dict[str, str]:
     from rtho.rths.rigs import RIG_KINDS
 
     kinds = dict(KIND_HELP)
-    for kind, desc in RIG_KINDS.items():  # simulated kinds added later show up too
-        kinds.setdefault(kind, desc)
+    for kind, registered in RIG_KINDS.items():  # simulated kinds added later show up too
+        kinds.setdefault(kind, registered.description)
     return kinds
 
 
 def print_rig_kinds() -> None:
     """Print the rig kinds, one line each (simulated kinds with their default limits)."""
-    from rtho.rths.rigs import DEFAULT_LIMITS
+    from rtho.rths.rigs import RIG_KINDS
 
     kinds = rig_kinds()
     width = max(len(k) for k in kinds)
     for kind, desc in kinds.items():
-        lim = DEFAULT_LIMITS.get(kind) if kind != "numerical" else None
+        registered = RIG_KINDS.get(kind) if kind != "numerical" else None
+        lim = registered.limits if registered is not None else None
         extra = (
             f" [default limits ±{lim.stroke_m:g} m, {lim.velocity_m_s:g} m/s, ±{lim.force_n:g} N]"
             if lim is not None

@@ -97,9 +97,9 @@ class SimTarget:
 
     def warm_up(self) -> None:
         """Build the default plant and run a few steps, so compiled kernels are ready."""
-        from rtho.rths.rigs import DEFAULT_LIMITS
+        from rtho.rths.rigs import RIG_KINDS
 
-        self._ensure_rig(DEFAULT_LIMITS[self.kind])
+        self._ensure_rig(RIG_KINDS[self.kind].limits)
         self.rig.prepare(RigSetup(case=KIND_CASE[self.kind], rate_hz=1024, n_steps=16, seed=0))
         zero = np.zeros(len(self.rig.command_names))
         for _ in range(16):

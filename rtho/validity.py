@@ -339,9 +339,10 @@ def _plausibility(
                 limit=0,
                 unit="samples",
             )
-    from rtho.rths.rigs import DEFAULT_LIMITS
+    from rtho.rths.rigs import RIG_KINDS
 
-    limits = expected.limits or DEFAULT_LIMITS.get(expected.rig_kind)
+    registered = RIG_KINDS.get(expected.rig_kind)
+    limits = expected.limits or (registered.limits if registered is not None else None)
     ranges = SENSOR_RANGES[expected.rig_kind](limits) if limits is not None else {}
     for name, rng in ranges.items():
         if name not in ch or ch[name].size == 0:

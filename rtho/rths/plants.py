@@ -136,7 +136,7 @@ ADC16 = 2.0**16  # seed study: 16-bit DAQ
 HYD_BULK_MODULUS_PA = 689e6  # Merritt 1967, Hydraulic Control Systems: design value 1e5 psi
 SUPPLY_PRESSURE_PA = 20.7e6  # 3000 psi, the usual servo-hydraulic supply (ours)
 ACT_AREA_M2 = 250e3 / SUPPLY_PRESSURE_PA  # 250-kN rating at supply pressure [C]
-ACT_HALF_STROKE_M = 0.25  # rigs.DEFAULT_LIMITS["sim-actuator-mr"], ours
+ACT_HALF_STROKE_M = 0.25  # rigs.RIG_KINDS["sim-actuator-mr"].limits, ours
 # trapped oil: the swept volume plus 20 % for manifold, hoses and end clearances (ours)
 ACT_TRAPPED_VOLUME_M3 = 1.2 * ACT_AREA_M2 * 2.0 * ACT_HALF_STROKE_M
 OIL_COLUMN_N_M = 4.0 * HYD_BULK_MODULUS_PA * ACT_AREA_M2**2 / ACT_TRAPPED_VOLUME_M3  # ≈ 5.5e7

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numba
@@ -54,19 +55,6 @@ from rtho.rths.plants import (
     table_meas_names,
 )
 from rtho.rths.rig import ActuatorLimits, RigSetup
-
-DEFAULT_LIMITS: dict[str, ActuatorLimits] = {
-    "sim-shake-table": ActuatorLimits(stroke_m=0.158, velocity_m_s=0.8, force_n=445.0),
-    "sim-actuator-mr": ActuatorLimits(stroke_m=0.25, velocity_m_s=1.0, force_n=250e3),
-    "numerical": ActuatorLimits(stroke_m=100.0, velocity_m_s=1e3, force_n=1e12),
-}
-
-RIG_KINDS: dict[str, str] = {
-    "sim-shake-table": "case 1: simulated electrodynamic shake table + physical 2-DOF specimen",
-    "sim-actuator-mr": "isolation-device family (case 2): simulated 250-kN servo-hydraulic "
-    "actuator + the case's device (seed: the 200-kN MR damper)",
-    "numerical": "every case: the whole structure numerical (ideal transfer system)",
-}
 
 #: fault-injection options of the simulated rigs: name -> (default, what it is)
 FAULT_OPTIONS: dict[str, tuple[float | None, str]] = {
@@ -557,15 +545,42 @@ def _device_case(setup: RigSetup) -> Any:
     return case
 
 
+@dataclass(frozen=True)
+class RigKind:
+    """A simulated rig kind: what it is, its default limits (module docstring) and its class."""
+
+    description: str
+    limits: ActuatorLimits
+    rig: Callable[..., Any]  # (limits, **config) -> the rig
+
+
+#: the simulated rig kinds, by name (hardware kinds are rig_agent's: `rig_agent.hardware`)
+RIG_KINDS: dict[str, RigKind] = {
+    "sim-shake-table": RigKind(
+        "case 1: simulated electrodynamic shake table + physical 2-DOF specimen",
+        ActuatorLimits(stroke_m=0.158, velocity_m_s=0.8, force_n=445.0),
+        SimShakeTable,
+    ),
+    "sim-actuator-mr": RigKind(
+        "isolation-device family (case 2): simulated 250-kN servo-hydraulic actuator + the "
+        "case's device (seed: the 200-kN MR damper)",
+        ActuatorLimits(stroke_m=0.25, velocity_m_s=1.0, force_n=250e3),
+        SimActuatorMR,
+    ),
+    "numerical": RigKind(
+        "every case: the whole structure numerical (ideal transfer system)",
+        ActuatorLimits(stroke_m=100.0, velocity_m_s=1e3, force_n=1e12),
+        NumericalRig,
+    ),
+}
+
+
 def make_rig(kind: str, limits: ActuatorLimits | None = None, **config: Any) -> Any:
     """A rig of `kind` (see RIG_KINDS) with `limits` (default per kind) and config options."""
     if kind not in RIG_KINDS:
         raise ValueError(f"kind: unknown rig kind {kind!r}; known: {sorted(RIG_KINDS)}")
-    lim = limits if limits is not None else DEFAULT_LIMITS[kind]
+    registered = RIG_KINDS[kind]
+    lim = limits if limits is not None else registered.limits
     if not isinstance(lim, ActuatorLimits):
         raise ValueError("limits must be an ActuatorLimits")
-    if kind == "sim-shake-table":
-        return SimShakeTable(lim, **config)
-    if kind == "sim-actuator-mr":
-        return SimActuatorMR(lim, **config)
-    return NumericalRig(lim, **config)
+    return registered.rig(lim, **config)

@@ -259,10 +259,10 @@ def test_every_simulated_rig_refuses_designs_outside_the_bounds(
 
 def test_the_hardware_rig_refuses_designs_outside_the_bounds() -> None:
     from rig_agent.hardware import make_hardware_rig
-    from rtho.rths.rigs import DEFAULT_LIMITS
+    from rtho.rths.rigs import RIG_KINDS
 
     rig = make_hardware_rig(
-        "actuator-mr", "127.0.0.1:9", DEFAULT_LIMITS["sim-actuator-mr"], step_timeout_s=0.1
+        "actuator-mr", "127.0.0.1:9", RIG_KINDS["sim-actuator-mr"].limits, step_timeout_s=0.1
     )
     try:
         with pytest.raises(ValueError, match=r"params\.eta"):

@@ -359,8 +359,12 @@ def mean_metrics(tests: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k in KEPT_METRICS:
         values = [m.get(k, math.nan) for m in tests]
-        if isinstance(values[0], dict):
-            out[k] = {d: float(np.mean([v[d] for v in values])) for d in values[0]}
+        shape = next((v for v in values if isinstance(v, dict)), None)
+        if shape is not None:  # per-DOF metrics; a failed test's are NaN
+            out[k] = {
+                d: float(np.mean([v[d] if isinstance(v, dict) else math.nan for v in values]))
+                for d in shape
+            }
         else:
             out[k] = float(np.mean(values))
     return out

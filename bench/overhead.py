@@ -9,7 +9,9 @@ clients (a warmed pool of processes, one agent token each, the typed `rtho_clien
 drive for `--seconds` (10; quick 5) the way `rig_agent` does: upload a small precomputed result
 (a distinct 0.5-s, 6-channel NPZ per test, built outside the timed calls) that also claims the
 next test (`claim_next`, one round trip), and claim on its own only when that answer held no
-job; `--no-piggyback` claims and uploads separately (two round trips per test). So the server
+job; every claim carries a fresh claim key, as the agent's do (`claim_key`: the server looks
+for the claim that key made before it claims; `--no-claim-key` leaves it out, to measure what it
+costs); `--no-piggyback` claims and uploads separately (two round trips per test). So the server
 does all its real work (lease, checksum, blob store, metrics from the channels, scoring and
 `tell` at the end of each generation) but no simulation runs. The study is stopped before the
 next run. Per test: its claim round trip (0 when the job came with the previous upload) plus its
@@ -117,13 +119,17 @@ def _warm(what: str) -> int:
     return os.getpid()
 
 
-def _agent_worker(args: tuple[str, str, str, int, float, int, bool]) -> dict[str, Any]:
+def _agent_worker(args: tuple[str, str, str, int, float, int, bool, bool]) -> dict[str, Any]:
     """One agent client: (claim) / upload until the study is over or the deadline passes."""
     import hashlib
 
-    from rtho_client import ApiError, ClaimedTest, RthoClient
+    from rtho_client import ApiError, ClaimedTest, RthoClient, new_claim_key
 
-    base_url, token, name, offset, deadline_s, stride, piggyback = args
+    base_url, token, name, offset, deadline_s, stride, piggyback, keyed = args
+
+    def key() -> str | None:
+        return new_claim_key() if keyed else None
+
     blobs = [small_channels(offset + stride * j) for j in range(64)]
     shas = [hashlib.sha256(b).hexdigest() for b in blobs]
     claim_ms: list[float] = []  # plain claims that returned a job
@@ -142,7 +148,7 @@ def _agent_worker(args: tuple[str, str, str, int, float, int, bool]) -> dict[str
             claimed_ms = 0.0
             if job is None:
                 t0 = time.perf_counter()
-                job = client.claim(agent_id)
+                job = client.claim(agent_id, claim_key=key())
                 t1 = time.perf_counter()
                 if job is None:
                     polls += 1
@@ -173,7 +179,7 @@ def _agent_worker(args: tuple[str, str, str, int, float, int, bool]) -> dict[str
             t2 = time.perf_counter()
             try:
                 if piggyback:
-                    _, nxt = client.upload_and_claim(job.test_id, meta, blobs[k], agent_id)
+                    _, nxt = client.upload_and_claim(job.test_id, meta, blobs[k], agent_id, key())
                 else:
                     client.upload_result(job.test_id, meta, blobs[k])
                     nxt = None
@@ -229,6 +235,7 @@ def run_rtho(
     pool: Any,
     server_workers: int = 1,
     piggyback: bool = True,
+    keyed: bool = True,
 ) -> list[dict[str, Any]]:
     """One server (`server_workers` processes) per backend; per agent count a fresh study
     driven for `seconds`."""
@@ -260,6 +267,7 @@ def run_rtho(
                         seconds,
                         1,
                         piggyback,
+                        keyed,
                     )
                     for i, tok in enumerate(agent_tokens[:n])
                 ]
@@ -284,6 +292,7 @@ def run_rtho(
                         "agents": n,
                         "server_workers": server_workers,
                         "piggyback": piggyback,
+                        "claim_key": keyed,
                         "study_status": final["status"],
                         "generation": final.get("generation"),
                         "fsync_ms": fsync_ms,
@@ -462,6 +471,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="claim and upload in separate round trips (no claim_next on the upload)",
     )
+    parser.add_argument(
+        "--no-claim-key",
+        action="store_true",
+        help="claims without a claim key (the agent always sends one)",
+    )
     args = parser.parse_args(argv)
     seconds = args.seconds or (5.0 if args.quick else 10.0)
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
@@ -496,7 +510,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                     continue
                 try:
                     runs = run_rtho(
-                        backend, counts, root, seconds, pool, workers, not args.no_piggyback
+                        backend,
+                        counts,
+                        root,
+                        seconds,
+                        pool,
+                        workers,
+                        not args.no_piggyback,
+                        not args.no_claim_key,
                     )
                 except Exception as exc:
                     results.append(
@@ -531,6 +552,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "swarm": SWARM,
             "n_samples": N_SAMPLES,
             "piggyback": not args.no_piggyback,
+            "claim_key": not args.no_claim_key,
             "rtho": results,
             "optuna": optuna_results,
         },

@@ -26,6 +26,19 @@ from rtho.cases.base import Case, GateModel
 from rtho.structures import modal_damping_matrix
 
 
+@functools.lru_cache(maxsize=256)
+def _loop_critical_delay(key: tuple[tuple[tuple[int, ...], bytes], ...]) -> float:
+    """`critical_delay` of (Mn, Cn, Kn, specimen A, B, C, D) given as (shape, float64 bytes):
+    a test of the same design on the same case asks again (the gate runs before and after the
+    pre-test, and an optimizer revisits designs), so the eigenproblems run once per loop model."""
+    from rtho.rths.stability import critical_delay
+
+    Mn, Cn, Kn, *phys = (
+        np.frombuffer(data, dtype="<f8").reshape(shape).copy() for shape, data in key
+    )
+    return critical_delay(Mn, Cn, Kn, (phys[0], phys[1], phys[2], phys[3]))
+
+
 def shear_stiffness(story_k: tuple[float, ...] | list[float]) -> np.ndarray:
     """Fixed-base shear-building stiffness matrix from the story stiffnesses, bottom to top."""
     n = len(story_k)
@@ -188,18 +201,17 @@ class ShakeTableCase(Case):
 
     def shake_table_gate(self, params: dict[str, float]) -> float:
         """Critical delay (s) of the loop: the numerical part (interface first) and the design
-        specimen (`rtho.rths.stability.critical_delay`)."""
-        from rtho.rths.stability import critical_delay
-
+        specimen (`rtho.rths.stability.critical_delay`), cached on exactly those matrices."""
         m, Cn, Kn = self.numerical_part(params)
         order = [len(m) - 1, *range(len(m) - 1)]  # the gate injects the force on DOF 0
-        Mn = np.diag(m[order])
-        return critical_delay(
-            Mn,
+        arrays = (
+            np.diag(m[order]),
             Cn[np.ix_(order, order)],
             Kn[np.ix_(order, order)],
-            specimen_physical_model(*self.design_specimen()),
+            *specimen_physical_model(*self.design_specimen()),
         )
+        key = tuple((a.shape, np.ascontiguousarray(a, dtype="<f8").tobytes()) for a in arrays)
+        return _loop_critical_delay(key)
 
     def gate_model(self, params: dict[str, float]) -> GateModel:
         """Critical delay of the shake-table loop for the design, enforced."""

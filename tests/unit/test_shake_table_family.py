@@ -178,3 +178,27 @@ def test_a_file_case_truth_gives_the_table_specimen_and_its_feedback() -> None:
     bad["truth"] = {"specimen": {"artificial_damping": {"apparent_ratio": 1.5}}}
     with pytest.raises(ValueError, match=r"case.truth.specimen.artificial_damping.apparent_ratio"):
         resolve_case(bad)
+
+
+def test_the_file_case_gate_is_computed_once_per_design() -> None:
+    """The gate of a file case is the uncached critical delay of its loop model, and a second
+    ask for the same design (the gate runs before and after the pre-test) hits the cache."""
+    from rtho.cases import shake_table
+    from rtho.rths.stability import critical_delay
+
+    case = get_case(resolve_case(str(EXAMPLE)))
+    shake_table._loop_critical_delay.cache_clear()
+    tau = case.shake_table_gate({"cb": 45.0})
+    m, C, K = case.numerical_part({"cb": 45.0})
+    order = [len(m) - 1, *range(len(m) - 1)]
+    direct = critical_delay(
+        np.diag(m[order]),
+        C[np.ix_(order, order)],
+        K[np.ix_(order, order)],
+        shake_table.specimen_physical_model(*case.design_specimen()),
+    )
+    assert tau == direct
+    assert case.shake_table_gate({"cb": 45.0}) == tau
+    assert case.shake_table_gate({"cb": 90.0}) != tau  # another design, another loop
+    info = shake_table._loop_critical_delay.cache_info()
+    assert (info.hits, info.misses) == (1, 2)

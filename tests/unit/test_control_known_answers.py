@@ -119,7 +119,10 @@ def test_fit_identification_known_answer() -> None:
     y = np.concatenate([y[3:], y[-3:]]) + 1e-6 * rng.standard_normal(n)
     out = fit_identification(u, y, rate, (0.0, 10.0), "sim", 0.005)
     model, fit = out["model"], out["fit"]
-    rel = 1e-9  # the optimiser is unchanged; the reported responses come from python-control
+    # the optimiser is unchanged; the reported responses come from python-control. Its
+    # converged parameters move by ~1e-8 relative between CPUs (BLAS kernels, FMA), so 1e-6
+    # (any real change of the fit or of the responses is far larger)
+    rel = 1e-6
     assert model["num"][0] == pytest.approx(5356387.345252474, rel=rel)
     assert model["den"] == pytest.approx(
         [1.0, 572.1466736389865, 94017.84420239653, 5360528.534870108], rel=rel

@@ -16,6 +16,10 @@ Methods (settings are in `METHODS` / `BO_SETTINGS` and written to the JSON):
 - `bo`: GP Bayesian optimisation (`rtho.optimizers.bo`) with the settings in `BO_SETTINGS`;
 - `bo_seeded`: the same, with `initial_points` = the numerical (OPT-SIM) optimum of the grid.
 
+`--verification K:R` gives every study the spec's verification phase: after its stop rule it
+re-tests its K best designs R times and answers with the lowest mean (`rtho.verification`); the
+K x R tests count in its tests spent.
+
 Evaluation (`--mode`, default "rths", the mode whose figures the README reports): "rths" runs
 every test of every study as a simulated RTHS test, the same request as `rtho simulate --mode
 rths` and `rtho optimize` (`rtho.rths.loop.run_test`, mode rths, rig sim-shake-table for case 1
@@ -246,6 +250,9 @@ MODEL_SOURCES = (
 #: 0.39 %; 1.47 % without) and moves by 0.5 % (standard error 0.16 %) at a 1/8192-s substep, a
 #: small bias of the default substep under the 1 % tolerance. `python -m bench.rths_scatter`.
 RTHS_OPTIONS: dict[str, Any] = {"perturb_plant": True}
+#: `--verification K:R`: every study re-tests its K best designs R times after its stop rule and
+#: answers with the lowest mean (`rtho.verification`; those tests count); None: no such phase
+VERIFICATION: dict[str, int] | None = None
 
 
 def rths_available() -> bool:
@@ -276,6 +283,7 @@ def base_spec(
             "rate_hz": RATE_HZ,
             "optimizer": {"name": optimizer, "seed": seed, "settings": settings or {}},
             "options": RTHS_OPTIONS if mode == "rths" else {},
+            "verification": VERIFICATION if optimizer != "grid" else None,
         }
     )
 
@@ -881,6 +889,7 @@ def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], mode: str) -> 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the bench, write the JSON, print the table."""
     global RTHS_REPEATS  # --repeats; read by design_metrics in the forked workers
+    global VERIFICATION  # --verification; read by base_spec in the forked workers
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="5 seeds instead of 20 (smoke run)")
     parser.add_argument("--seeds", type=int, default=None, help="number of seeds (default 20)")
@@ -912,12 +921,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         "default 1, the benchmark's)",
     )
     parser.add_argument(
+        "--verification",
+        default=None,
+        metavar="K:R",
+        help="every study re-tests its K best designs R times after its stop rule and answers "
+        "with the lowest mean (the spec's `verification`; counted in the tests)",
+    )
+    parser.add_argument(
         "--repeats",
         type=int,
         default=RTHS_REPEATS,
         help=f"rths mode: RTHS tests per design for the mean objective (default {RTHS_REPEATS})",
     )
     args = parser.parse_args(argv)
+    if args.verification is not None:
+        try:
+            top_k, repeats = (int(v) for v in args.verification.split(":"))
+        except ValueError:
+            parser.error("--verification must be K:R, two integers (e.g. 2:3)")
+        if not (1 <= top_k <= 20 and 2 <= repeats <= 64):
+            parser.error("--verification: K in 1..20, R in 2..64")
+        VERIFICATION = {"top_k": top_k, "repeats": repeats}
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
     RTHS_REPEATS = args.repeats
@@ -1057,6 +1081,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "note": args.note,
         "rths_options": RTHS_OPTIONS if mode == "rths" else None,
         "rths_repeats": RTHS_REPEATS if mode == "rths" else None,
+        "verification": VERIFICATION,
         "workers": args.workers,
         "rate_hz": RATE_HZ,
         "within": WITHIN,

@@ -51,7 +51,8 @@ FAILED, CANCELLED, FINISHED = st.FAILED, st.CANCELLED, st.TEST_FINISHED
 
 @dataclass(frozen=True)
 class Claim:
-    """A freshly claimed test row and its lease (the row's job fields come back with it)."""
+    """A claimed test row and its lease, fresh or repeated (`reclaim`); the job fields come
+    back with it."""
 
     test_id: int
     lease_token: str

@@ -14,14 +14,16 @@ from collections.abc import Iterator
 from datetime import datetime
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
 from support.specs import small_pso_spec
 
+from rtho.channels import Channels
 from rtho.spec import StudySpec
 from rtho_client import new_claim_key
-from server import queue
+from server import errors, queue
 from server.app import create_app
 from server.blobs import BlobStore
 from server.config import Settings
@@ -161,3 +163,38 @@ def test_the_key_is_validated_and_repeats_over_http(
         ).json()
         assert sum(t["status"] == "claimed" for t in tests) == 1
         assert json.loads(json.dumps(again.json()))["attempt"] == 1
+
+
+def test_a_refused_upload_with_a_key_claims_nothing(engine: Services, make_channels: Any) -> None:
+    """A truncated or garbage (NaN) upload that asks for its next job with a key is refused
+    before any claim: no job is handed out, the test is not scored, and the key holds nothing.
+    (Badly tracked RTHS uploads meet the same verdict first: tests/integration/test_validity_api.)"""
+    agent = engine.dispatch.register_agent("rig", "numerical", {}, None)
+    job = engine.dispatch.claim(agent)
+    assert job is not None
+    key = new_claim_key()
+    good = make_channels(job).to_npz_bytes()
+    truncated = good[: len(good) // 2]
+    meta = {
+        "lease_token": job["lease_token"],
+        "status": "completed",
+        "channels_sha256": hashlib.sha256(truncated).hexdigest(),
+    }
+    with pytest.raises(errors.BadResult):
+        engine.intake.upload(job["test_id"], meta, truncated, None, agent, key)
+    good_ch = make_channels(job)
+    bad = Channels(dt=good_ch.dt)
+    for name in good_ch.names():
+        values = np.array(good_ch.data[name], dtype=np.float64)
+        if name == "acc_floor1":
+            values[len(values) // 2] = np.nan  # garbage: a non-finite sample
+        bad.add(name, values, good_ch.units.get(name, ""))
+    blob = bad.to_npz_bytes()
+    meta["channels_sha256"] = hashlib.sha256(blob).hexdigest()
+    with pytest.raises(errors.InvalidTest):
+        engine.intake.upload(job["test_id"], meta, blob, None, agent, key)
+    assert [t for t, _, _ in _held(engine)] == []  # re-queued, nothing new claimed for it
+    with engine.db.read_session() as session:
+        assert session.get(RthsTest, job["test_id"]).status == queue.QUEUED  # type: ignore[union-attr]
+    again = engine.dispatch.claim(agent, None, key)  # the key made no claim: a fresh one
+    assert again is not None and again["attempt"] == 1 + (again["test_id"] == job["test_id"])
